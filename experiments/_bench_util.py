@@ -8,6 +8,9 @@
 - `strong_types`: casts every leaf of a pytree to a strong dtype (Brax's `step` returns
   weak-typed float32 leaves where `reset` returns strong ones).
 - `run_header` / `versions` / `card_name`: the card, the date and the library versions of a run.
+- `CompileAhead`: compiles lowered programs in worker threads while the main thread runs
+  earlier ones (XLA releases the GIL while it compiles), so a study of many programs pays
+  for compilation roughly once instead of once per program.
 - `write_section`: writes or replaces one named section of a Markdown file between
   `<!-- BEGIN name -->` and `<!-- END name -->`, so several scripts can share one document.
 
@@ -102,6 +105,45 @@ def time_calls(
 def time_jitted(fn: Callable[..., Any], *args: Any, warmup: int = 2, repeats: int = 3) -> Timing:
     """`time_calls` for a jitted function called with the same arguments every time."""
     return time_calls(fn, *args, warmup=warmup, repeats=repeats)[0]
+
+
+class CompileAhead:
+    """Compiles lowered programs in a thread pool; `get(key)` waits for one.
+
+        ahead = CompileAhead(workers=4)
+        ahead.submit("a", jax.jit(f).lower(x_spec))   # lower on the calling thread
+        compiled, seconds = ahead.get("a")            # seconds: wall time of that compile
+
+    Lowering (tracing) stays on the caller's thread; only `Lowered.compile()` runs in the
+    pool. The seconds are measured under the load of the other compiles and runs, so they
+    are an upper bound of a lone compile. A failed compile re-raises in `get`.
+    """
+
+    def __init__(self, workers: int = 4) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.workers = max(1, int(workers))
+        self.pool = ThreadPoolExecutor(self.workers, thread_name_prefix="compile")
+        self.futures: dict[Any, Any] = {}
+
+    def submit(self, key: Any, lowered: Any) -> None:
+        def job():
+            t0 = time.perf_counter()
+            compiled = lowered.compile()
+            return compiled, time.perf_counter() - t0
+
+        self.futures[key] = self.pool.submit(job)
+
+    def __contains__(self, key: Any) -> bool:
+        return key in self.futures
+
+    def get(self, key: Any) -> tuple[Any, float]:
+        return self.futures.pop(key).result()
+
+    def close(self, wait: bool = True) -> None:
+        """Cancels the compiles not yet started; with `wait`, waits for the running ones."""
+        self.pool.shutdown(wait=wait, cancel_futures=True)
+        self.futures.clear()
 
 
 class TraceCounter:

@@ -3,6 +3,7 @@ vmapped runs, `preset=paper`, and the grid that chose the default preset.
 
     python experiments/bench_train.py --json $OUT/bench_train.json
 
+Every program is compiled ahead in `--compile-workers` threads while earlier ones are timed.
 Every figure is measured in this one run, next to its baseline (raw physics steps/s at the
 same batch, one run vs many). Timed chunks are warmed up (the first chunk pays for the
 compile and the burn-in) and the median of `--repeats` chunks is reported. Writes the
@@ -36,6 +37,8 @@ def parse_args(argv=None):
     p.add_argument("--json", default=None)
     p.add_argument("--doc", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "performance.md"))
     p.add_argument("--cache-dir", default=None)
+    p.add_argument("--compile-workers", type=int, default=3,
+                   help="programs compiled ahead in threads while earlier ones are timed")
     return p.parse_args(argv)
 
 
@@ -47,7 +50,7 @@ def main(argv=None):
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     import jax.numpy as jnp
 
-    from relara_jax import envs
+    from relara_jax import envs, runner
     from relara_jax.cli import compose
     from relara_jax.relara import make_train, run_keys
 
@@ -67,21 +70,43 @@ def main(argv=None):
                       "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
         return compose(items)
 
-    def time_trainer(label, config):
-        """Compile, one warm-up chunk, then the median of `repeats` chunks."""
+    ahead = bu.CompileAhead(args.compile_workers)
+    plan: list[tuple[str, object]] = []  # (label, config) in timing order, compiled ahead in threads
+
+    def prepare(config):
+        trainer = make_train(config)
+        t0 = time.perf_counter()
+        compiled = runner.lower_chunk(trainer).compile()
+        return trainer, compiled, time.perf_counter() - t0
+
+    class _Job:  # what CompileAhead compiles: build, lower and compile one trainer in the pool
+        def __init__(self, config):
+            self.config = config
+
+        def compile(self):
+            return prepare(self.config)
+
+    def plan_trainer(label, config):
+        plan.append((label, config))
+
+    def time_trainer(index):
+        """The compiled chunk of plan[index]: one warm-up chunk, then the median of `repeats` chunks."""
+        label, config = plan[index]
+        for ahead_index in range(index, min(len(plan), index + ahead.workers + 1)):
+            if ahead_index not in ahead and ahead_index not in started:
+                ahead.submit(ahead_index, _Job(plan[ahead_index][1]))
+                started.add(ahead_index)
         entry = {"label": label, "num_envs": config.num_envs, "grad_steps": config.grad_steps,
                  "batch": config.policy_agent.batch_size, "runs": config.num_runs,
-                 "reward_agent": config.reward_agent.enabled}
+                 "reward_agent": config.reward_agent.enabled, "matmul_precision": config.matmul_precision}
         if over_budget():
             entry["error"] = "skipped: time budget"
             results["configs"].append(entry)
             return entry
         try:
-            trainer = make_train(config)
+            (trainer, compiled, compile_s), _ = ahead.get(index)
+            entry["compile_s"] = compile_s
             state = trainer.init(*run_keys(config))
-            t0 = time.perf_counter()
-            compiled = trainer.chunk.lower(state).compile()
-            entry["compile_s"] = time.perf_counter() - t0
             timing, _ = bu.time_calls(lambda s, *_: compiled(s), state, warmup=1, repeats=args.repeats, carry=True)
             chunk_s = timing.median_s
             entry["chunk_s"] = chunk_s
@@ -89,7 +114,7 @@ def main(argv=None):
             entry["steps_per_s_per_run"] = config.chunk_steps / chunk_s
             entry["aggregate_steps_per_s"] = config.chunk_steps * config.num_runs / chunk_s
             entry["samples_per_transition"] = config.grad_steps * config.policy_agent.batch_size / config.num_envs
-            del state
+            del state, compiled
         except Exception as error:  # one failing configuration must not end the benchmark
             entry["error"] = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
         print(json.dumps(entry), flush=True)
@@ -98,6 +123,8 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(results, f, indent=2)
         return entry
+
+    started: set[int] = set()
 
     def time_physics(num_envs, steps=100):
         task = envs.make(args.env)
@@ -118,43 +145,49 @@ def main(argv=None):
         return {"num_envs": num_envs, "ms_per_step": timing.median_s / steps * 1e3,
                 "steps_per_s": num_envs * steps / timing.median_s}
 
-    # 1. THE DEFAULT PRESET: one run, physics alone, collection alone, full training
+    # The plan, in timing order. Every program is compiled ahead in `--compile-workers` threads.
+    # 1. THE DEFAULT PRESET: one run, collection alone, SAC alone (physics alone is timed below)
     default = config_for("parallel", 1)
     results["default"] = {"num_envs": default.num_envs, "grad_steps": default.grad_steps,
                           "batch": default.policy_agent.batch_size}
-    physics = time_physics(default.num_envs, steps=10 if args.quick else 100)
-    results["physics_same_batch"] = physics
-    print(json.dumps({"physics": physics}), flush=True)
-    full = time_trainer("parallel, 1 run", default)
-    collect_only = time_trainer(
-        "parallel, 1 run, collection only (no updates)",
-        config_for("parallel", 1, **{"policy_agent.burn_in": 10**9, "reward_agent.burn_in": 10**9}),
-    )
-    sac = time_trainer("parallel, 1 run, reward_agent=off (SAC)", config_for("parallel", 1, reward_agent="off"))
-
+    plan_trainer("parallel, 1 run", default)
+    plan_trainer("parallel, 1 run, collection only (no updates)",
+                 config_for("parallel", 1, **{"policy_agent.burn_in": 10**9, "reward_agent.burn_in": 10**9}))
+    plan_trainer("parallel, 1 run, reward_agent=off (SAC)", config_for("parallel", 1, reward_agent="off"))
     # 2. VMAPPED RUNS of the default preset
-    for runs in [int(r) for r in args.runs.split(",") if int(r) != 1]:
-        time_trainer(f"parallel, {runs} runs", config_for("parallel", runs))
-
+    run_counts = [int(r) for r in args.runs.split(",")]
+    for runs in [r for r in run_counts if r != 1]:
+        plan_trainer(f"parallel, {runs} runs", config_for("parallel", runs))
     # 2b. MATMUL PRECISION: the same programs with other float32 matmul precisions
     for precision in [p for p in args.precisions.split(",") if p]:
-        for runs in (1, max(int(r) for r in args.runs.split(","))):
-            time_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
+        for runs in sorted({1, max(run_counts)}):
+            plan_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
-
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
-    for runs in [int(r) for r in args.paper_runs.split(",")]:
-        time_trainer(f"paper, {runs} runs", config_for("paper", runs, **paper_overrides))
-
+    for runs in [int(r) for r in args.paper_runs.split(",") if r]:
+        plan_trainer(f"paper, {runs} runs", config_for("paper", runs, **paper_overrides))
     # 4. THE GRID that chose the default preset
-    for item in args.grid.split(",") if not args.quick else []:
+    for item in [g for g in args.grid.split(",") if g] if not args.quick else []:
         num_envs, grad_steps, batch = (int(x) for x in item.split(":"))
-        time_trainer(
+        plan_trainer(
             f"grid {num_envs}:{grad_steps}:{batch}",
             config_for("parallel", 1, num_envs=num_envs, grad_steps=grad_steps, chunk_steps=num_envs * 50,
                        **{"policy_agent.batch_size": batch, "reward_agent.batch_size": batch}),
         )
+
+    # Compiles start now; physics is timed while they run, then the trainers in plan order.
+    time_trainer_entries = []
+    for index in range(min(len(plan), ahead.workers)):
+        ahead.submit(index, _Job(plan[index][1]))
+        started.add(index)
+    physics = time_physics(default.num_envs, steps=10 if args.quick else 100)
+    results["physics_same_batch"] = physics
+    print(json.dumps({"physics": physics}), flush=True)
+    for index in range(len(plan)):
+        time_trainer_entries.append(time_trainer(index))
+    ahead.close(wait=False)
+    full, collect_only, sac = time_trainer_entries[:3]
     results["elapsed_s"] = time.perf_counter() - start
 
     # REPORT
@@ -182,6 +215,9 @@ def main(argv=None):
             split += f" Without a reward agent (SAC) the iteration takes {sac['iteration_ms']:.2f} ms."
     one = full.get("aggregate_steps_per_s")
     vm = [e for e in results["configs"] if e["label"].startswith("parallel,") and e["label"].endswith(" runs")]
+    paper = {e["runs"]: e for e in results["configs"] if e["label"].startswith("paper,") and "aggregate_steps_per_s" in e}
+    paper_scale = "; ".join(f"{r} runs: {paper[r]['aggregate_steps_per_s'] / paper[1]['aggregate_steps_per_s']:.1f}× one run"
+                            for r in sorted(paper) if r != 1 and 1 in paper)
     scale = "; ".join(f"{e['runs']} runs: {e['aggregate_steps_per_s'] / one:.1f}× one run" for e in vm
                       if one and "aggregate_steps_per_s" in e)
     body = "\n".join([
@@ -194,7 +230,12 @@ def main(argv=None):
         "",
         split,
         "",
-        f"Vmapped runs, aggregate env steps/s relative to one run: {scale or 'not measured'}.",
+        f"Vmapped runs of the default preset, aggregate env steps/s relative to one run: {scale or 'not measured'}.",
+        "",
+        f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
+        "",
+        f"Compilation: {ahead.workers} programs compile ahead in threads while earlier ones are timed, so a compile "
+        "time here is wall time under that load (an upper bound of a lone compile; about 0 on a persistent-cache hit).",
         "",
         table,
         "",

@@ -74,6 +74,8 @@ def parse_args(argv=None):
     p.add_argument("--force", action="store_true", help="re-run variants whose CSV exists")
     p.add_argument("--budget-min", type=float, default=None, help="start no variant after this many minutes")
     p.add_argument("--dry-run", action="store_true", help="print the overrides of each variant and stop")
+    p.add_argument("--compile-workers", type=int, default=3,
+                   help="variants compiled ahead in threads while one trains (0: compile each when it starts)")
     return p.parse_args(argv)
 
 
@@ -98,18 +100,41 @@ def _clean(value: Any) -> Any:
     return value
 
 
-def run_variant(args, study: str, task: str, variant: str, overrides: list[str], card: str) -> dict[str, Any] | None:
+def csv_path(args, study: str, task: str, variant: str) -> str:
+    return os.path.join(args.out, study, f"{task}__{variant}.csv")
+
+
+def prepare(config):
+    """Builds and compiles one variant (in a compile thread; Hydra's compose stays on the main
+    thread): (config, trainer, compiled, seconds)."""
+    import jax
+
+    from relara_jax import runner
+    from relara_jax.relara import make_train
+
+    trainer = make_train(config)
+    runner.check_memory(trainer, jax.devices()[:1])
+    t0 = time.perf_counter()
+    compiled = runner.lower_chunk(trainer).compile()
+    return config, trainer, compiled, time.perf_counter() - t0
+
+
+def run_variant(args, study: str, task: str, variant: str, overrides: list[str], card: str,
+                prepared=None) -> dict[str, Any] | None:
+    """Trains one variant; `prepared` is what `prepare(overrides)` returned (compiled ahead)."""
     from relara_jax import runner
     from relara_jax.cli import compose
 
-    directory = os.path.join(args.out, study)
-    os.makedirs(directory, exist_ok=True)
-    stem = os.path.join(directory, f"{task}__{variant}")
-    path = stem + ".csv"
+    path = csv_path(args, study, task, variant)
+    stem = path[: -len(".csv")]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
     if os.path.exists(path) and not args.force:
         print(f"[{study}] {task} {variant}: skipped ({path} exists; --force re-runs it)", flush=True)
         return None
-    config = compose(overrides)
+    if prepared is not None:
+        config, trainer, compiled, compile_s = prepared
+    else:
+        config, trainer, compiled, compile_s = compose(overrides), None, None, None
     date = bu.utc_now()
     partial = path + ".partial"
     handle = open(partial, "w", newline="")
@@ -124,7 +149,8 @@ def run_variant(args, study: str, task: str, variant: str, overrides: list[str],
 
     t0 = time.perf_counter()
     try:
-        result = runner.train(config, write=False, on_chunk=on_chunk)
+        result = runner.train(config, write=False, on_chunk=on_chunk, trainer=trainer, compiled=compiled,
+                              compile_seconds=compile_s)
     finally:
         handle.close()
     total_s = time.perf_counter() - t0
@@ -171,16 +197,49 @@ def main(argv=None) -> int:
             for variant, extra in variants:
                 print(f"{task} {variant}: {' '.join(overrides_for(args, task, extra))}")
         return 0
+    from relara_jax.cli import compose
+
     card = bu.card_name()
     start = time.perf_counter()
-    for task in args.tasks:
-        for variant, extra in variants:
+    todo = [(task, variant, overrides_for(args, task, extra)) for task in args.tasks for variant, extra in variants]
+    if not args.force:
+        for task, variant, _ in todo:
+            if os.path.exists(csv_path(args, args.study, task, variant)):
+                print(f"[{args.study}] {task} {variant}: skipped (its CSV exists; --force re-runs it)", flush=True)
+        todo = [t for t in todo if args.force or not os.path.exists(csv_path(args, args.study, *t[:2]))]
+    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile.
+    ahead = bu.CompileAhead(args.compile_workers) if args.compile_workers > 0 else None
+    submitted = 0
+
+    def top_up(running: int) -> None:
+        nonlocal submitted
+        while ahead is not None and submitted < len(todo) and submitted <= running + ahead.workers:
+            ahead.submit(submitted, _Deferred(compose(todo[submitted][2])))
+            submitted += 1
+
+    try:
+        for index, (task, variant, overrides) in enumerate(todo):
             if args.budget_min is not None and (time.perf_counter() - start) / 60 > args.budget_min:
                 print(f"[{args.study}] budget of {args.budget_min} min reached; the rest is left for the next call",
                       flush=True)
                 return 0
-            run_variant(args, args.study, task, variant, overrides_for(args, task, extra), card)
+            top_up(index)
+            prepared = ahead.get(index)[0] if ahead is not None else None
+            run_variant(args, args.study, task, variant, overrides, card, prepared=prepared)
+    finally:
+        if ahead is not None:
+            ahead.close(wait=False)
     return 0
+
+
+class _Deferred:
+    """Looks like a `jax.stages.Lowered` to `CompileAhead`: `compile()` runs `prepare` in the pool."""
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def compile(self):
+        return prepare(self.config)
 
 
 if __name__ == "__main__":

@@ -134,6 +134,24 @@ def init_state(trainer: Trainer, mesh: Mesh | None) -> TrainState:
     return jax.jit(trainer.init, out_shardings=shardings)(keys, betas)
 
 
+def lower_chunk(trainer: Trainer, state: TrainState | None = None, mesh: Mesh | None = None):
+    """The chunk lowered for `state` (default: the shapes of a fresh state), ready to `.compile()`.
+
+    One device: lowered from shapes alone, so that a fresh state (uncommitted arrays), a
+    restored one (committed to device 0) and no state at all compile to the same program. A
+    mesh pins the shardings of the state it is given."""
+    if mesh is not None:
+        if state is None:
+            raise ValueError("lowering for a mesh needs the sharded state")
+        return trainer.chunk.lower(state)
+    if state is None:
+        state = jax.eval_shape(trainer.init, *run_keys(trainer.config))
+    shapes = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), state
+    )
+    return trainer.chunk.lower(shapes)
+
+
 def _finite_check(summary: dict[str, np.ndarray], config: TrainConfig, env_steps: int) -> None:
     for name, values in summary.items():
         values = np.asarray(values)
@@ -191,12 +209,15 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
           state: TrainState | None = None, start_chunk: int = 0, trainer: Trainer | None = None,
           should_stop: Callable[[], bool] | None = None, run_dir: str | None = None,
           checkpointer=None, metrics_purge_step: int | None = None,
-          debug_nan_at_chunk: int | None = None) -> RunResult:
+          debug_nan_at_chunk: int | None = None, compiled=None,
+          compile_seconds: float | None = None) -> RunResult:
     """Trains every run of the config's grid; returns the final state and the metric rows.
 
     With `write`, the run directory gets the config, the metrics files and checkpoints
     (`checkpointer`, else a new `checkpoint.Checkpointer`). `resume` passes the restored
-    `state`, its `start_chunk`, the run directory and its checkpointer."""
+    `state`, its `start_chunk`, the run directory and its checkpointer. `compiled` is the
+    chunk already compiled by `lower_chunk(trainer).compile()` (the experiments compile
+    several programs ahead in threads), with the `compile_seconds` it took."""
     from relara_jax.checkpoint import Checkpointer
 
     if write and run_dir is None:
@@ -213,13 +234,9 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
         state = init_state(trainer, mesh)
 
     t0 = time.perf_counter()
-    # One device: lower from shapes alone, so that a fresh state (uncommitted arrays) and a
-    # restored one (committed to device 0) compile to the same program. A mesh pins shardings.
-    lower_with = state if mesh is not None else jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False)), state
-    )
-    compiled = trainer.chunk.lower(lower_with).compile()
-    compile_seconds = time.perf_counter() - t0
+    if compiled is None:
+        compiled = lower_chunk(trainer, state, mesh).compile()
+    compile_seconds = time.perf_counter() - t0 if compile_seconds is None else compile_seconds
 
     recorder = MetricsRecorder(run_dir, config.tensorboard, config.num_runs, metrics_purge_step) if write else None
     if write and checkpointer is None:
