@@ -172,6 +172,17 @@ def run_stats(rows, beta=None):
     return mean_se(whole), mean_se(final), int(steps)
 
 
+def ended_chunks(rows):
+    """'k of n': the (run, chunk) rows whose chunk saw at least one episode end. A return is
+    only measured where an episode ended, so a small k means few (and possibly only
+    successful, i.e. early-ending) episodes behind the figure."""
+    if not rows:
+        return NOT_RUN
+    ended = sum(1 for r in rows if isinstance(r["episode_return_mean"], float)
+                and math.isfinite(r["episode_return_mean"]))
+    return f"{ended} of {len(rows)}"
+
+
 def fmt(ms, scale=1.0):
     m, se, n = ms
     if n == 0:
@@ -204,7 +215,19 @@ def header_lines(results, study, data, command):
     return lines, cards
 
 
-def honesty(cards):
+def discussion(results, study):
+    """The hand-written discussion of a study: `<results>/<study>/DISCUSSION.md`, kept beside its data."""
+    path = os.path.join(results, study, "DISCUSSION.md")
+    if os.path.exists(path):
+        with open(path) as f:
+            return f.read().strip()
+    return None
+
+
+def honesty(cards, results=None, study=None):
+    written = discussion(results, study) if results and study else None
+    if written and cards:
+        return written
     if not cards:
         return ("_No GPU results exist yet: this section has not been run. Every \"not yet run\" cell is "
                 "filled by the command above._")
@@ -258,6 +281,7 @@ def section_table1(results, data, doc_dir):
     header = ["Task", "env steps/run", "ReLara ours (whole training)", "ReLara ours (final 10%)", "ReLara paper",
               "SAC ours (whole training)", "SAC ours (final 10%)", "SAC paper"]
     header += [f"{b} ours (paper)" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
+    header += ["run-chunks with an ended episode (ReLara / SAC)"]
     table = []
     plots = []
     for task in TASKS + MISSING_TASKS:
@@ -279,14 +303,19 @@ def section_table1(results, data, doc_dir):
                              if (task, v) in data])
                 plots.append(f"![{name}](plots/{png})")
         row += [f"{NOT_RUN} ({paper[b]})" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
+        row += [" / ".join(ended_chunks(data.get((task, v), [])) for v in ("relara", "sac"))
+                if task not in MISSING_TASKS else "–"]
         table.append(row)
     body = ["## Table 1: ReLara vs the baselines", "", *lines, "",
             "Ours: average episodic return over the whole of training (the mean over chunks of each run's "
             "`episode_return_mean`, then mean ± standard error across seeds, as the paper's Table 1), and the "
             "final return (the last 10% of training). The paper's MountainCar row is scaled by 1/100 (its "
             "success reward is 100); ours is shown raw and /100. TD3, PPO, RND, ROSA and ExploRS are not "
-            "implemented in our engine; RobotReach and RobotPush have no task in this project.", "",
-            bu.markdown_table(header, table), "", honesty(cards), ""]
+            "implemented in our engine; RobotReach and RobotPush have no task in this project. A return is "
+            "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
+            "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
+            "episodes, biased towards the episodes that end early.", "",
+            bu.markdown_table(header, table), "", honesty(cards, results, "table1"), ""]
     if plots:
         body += ["Learning curves (mean ± s.e. across seeds):", "", *plots, ""]
     return "\n".join(body)
@@ -317,7 +346,7 @@ def _ablation(results, data, study, title, variants, paper, note, beta_mode=Fals
             cells += [ours, paper[name][i]]
         row.append("–" if task in MISSING_TASKS else (str(steps) if steps else NOT_RUN))
         table.append(row + cells)
-    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards), ""])
+    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards, results, study), ""])
 
 
 def section_table2(results, data, _doc_dir):
@@ -364,7 +393,7 @@ def _comparison(results, data, study, title, variants, note):
                           f"{last['wall_time']:.1f}"])
     if not table:
         table = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in variants.values()]
-    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards), ""])
+    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards, results, study), ""])
 
 
 def section_quirks(results, data, _doc_dir):
