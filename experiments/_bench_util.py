@@ -35,6 +35,26 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+
+def display_command(script: str, argv: Sequence[str], repo: str) -> str:
+    """`python <script> <argv>` as run, with paths outside `repo` reduced to `<dir>/<last part>`."""
+    import shlex
+
+    def shown(path: str) -> str:
+        rel = os.path.relpath(path, repo)
+        return rel if not rel.startswith("..") else os.path.join("<dir>", os.path.basename(path.rstrip("/")))
+
+    parts = []
+    for a in argv:
+        if os.path.isabs(a):
+            a = shown(a)
+        elif "=" in a and os.path.isabs(a.split("=", 1)[1]):
+            k, v = a.split("=", 1)
+            a = f"{k}={shown(v)}"
+        parts.append(a)
+    return f"python {script}" + ("" if not parts else " " + " ".join(shlex.quote(p) for p in parts))
+
+
 # -- timing ---------------------------------------------------------------------------------
 
 
@@ -133,6 +153,12 @@ class CompileAhead:
             return compiled, time.perf_counter() - t0
 
         self.futures[key] = self.pool.submit(job)
+
+    def wait_all(self) -> None:
+        """Blocks until every submitted compile has finished (failures re-raise later, in `get`)."""
+        from concurrent.futures import wait
+
+        wait(list(self.futures.values()))
 
     def __contains__(self, key: Any) -> bool:
         return key in self.futures

@@ -43,7 +43,6 @@ import json
 import math
 import os
 import re
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -1153,18 +1152,7 @@ def _sanitize(obj):
 
 
 def _display_command(argv: list[str]) -> str:
-    """The command as run, with paths outside the repository reduced to their last part."""
-    shown = []
-    for a in argv:
-        if os.path.isabs(a):
-            rel = os.path.relpath(a, REPO)
-            a = rel if not rel.startswith("..") else os.path.join("<dir>", os.path.basename(a.rstrip("/")))
-        elif "=" in a and os.path.isabs(a.split("=", 1)[1]):
-            k, v = a.split("=", 1)
-            rel = os.path.relpath(v, REPO)
-            a = f"{k}={rel if not rel.startswith('..') else os.path.join('<dir>', os.path.basename(v.rstrip('/')))}"
-        shown.append(a)
-    return "python experiments/bench_physics.py" + ("" if not shown else " " + " ".join(shlex.quote(s) for s in shown))
+    return bu.display_command("experiments/bench_physics.py", argv, REPO)
 
 
 # =====================================================================================

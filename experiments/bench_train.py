@@ -3,7 +3,8 @@ vmapped runs, `preset=paper`, and the grid that chose the default preset.
 
     python experiments/bench_train.py --json $OUT/bench_train.json
 
-Every program is compiled ahead in `--compile-workers` threads while earlier ones are timed.
+Physics is timed first; then every program compiles in `--compile-workers` threads, and the
+timing starts when all are compiled (`--overlap` times while later ones compile: faster, noisier).
 Every figure is measured in this one run, next to its baseline (raw physics steps/s at the
 same batch, one run vs many). Timed chunks are warmed up (the first chunk pays for the
 compile and the burn-in) and the median of `--repeats` chunks is reported. Writes the
@@ -37,8 +38,9 @@ def parse_args(argv=None):
     p.add_argument("--json", default=None)
     p.add_argument("--doc", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "performance.md"))
     p.add_argument("--cache-dir", default=None)
-    p.add_argument("--compile-workers", type=int, default=3,
-                   help="programs compiled ahead in threads while earlier ones are timed")
+    p.add_argument("--compile-workers", type=int, default=4, help="programs compiled at once in threads")
+    p.add_argument("--overlap", action="store_true",
+                   help="time earlier programs while later ones compile (faster; perturbs the timings)")
     return p.parse_args(argv)
 
 
@@ -51,8 +53,9 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from relara_jax import envs, runner
+    from relara_jax.algos import make_train
     from relara_jax.cli import compose
-    from relara_jax.relara import make_train, run_keys
+    from relara_jax.relara import run_keys
 
     start = time.perf_counter()
     results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "configs": []}
@@ -114,7 +117,7 @@ def main(argv=None):
             entry["steps_per_s_per_run"] = config.chunk_steps / chunk_s
             entry["aggregate_steps_per_s"] = config.chunk_steps * config.num_runs / chunk_s
             entry["samples_per_transition"] = config.grad_steps * config.policy_agent.batch_size / config.num_envs
-            del state, compiled
+            del state
         except Exception as error:  # one failing configuration must not end the benchmark
             entry["error"] = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
         print(json.dumps(entry), flush=True)
@@ -176,14 +179,21 @@ def main(argv=None):
                        **{"policy_agent.batch_size": batch, "reward_agent.batch_size": batch}),
         )
 
-    # Compiles start now; physics is timed while they run, then the trainers in plan order.
-    time_trainer_entries = []
-    for index in range(min(len(plan), ahead.workers)):
-        ahead.submit(index, _Job(plan[index][1]))
-        started.add(index)
+    # Physics first, on a quiet machine; then every trainer compiles in the pool, and (unless
+    # --overlap) the timing starts once all compiles are done, so no compile (host load, GPU
+    # autotuning) runs beside a timed chunk. With --overlap, later programs compile while
+    # earlier ones are timed: faster, but the timings are perturbed (measured: raw physics
+    # 3.33 ms per step beside compiles against 2.04 ms alone, H200).
     physics = time_physics(default.num_envs, steps=10 if args.quick else 100)
     results["physics_same_batch"] = physics
     print(json.dumps({"physics": physics}), flush=True)
+    time_trainer_entries = []
+    for index in range(len(plan) if not args.overlap else min(len(plan), ahead.workers)):
+        ahead.submit(index, _Job(plan[index][1]))
+        started.add(index)
+    if not args.overlap:
+        ahead.wait_all()
+        results["compile_wall_s"] = time.perf_counter() - start
     for index in range(len(plan)):
         time_trainer_entries.append(time_trainer(index))
     ahead.close(wait=False)
@@ -223,7 +233,8 @@ def main(argv=None):
     body = "\n".join([
         "## Trainer speed (experiments/bench_train.py)",
         "",
-        bu.run_header(command="python experiments/bench_train.py"),
+        bu.run_header(command=bu.display_command("experiments/bench_train.py", sys.argv[1:] if argv is None else argv,
+                                                     os.path.dirname(os.path.dirname(os.path.abspath(__file__))))),
         "",
         f"Raw physics of `{args.env}` with the training wrappers at batch {physics['num_envs']}, in the same run: "
         f"{physics['ms_per_step']:.2f} ms per step, {bu.fmt_rate(physics['steps_per_s'])} env steps/s.",
@@ -234,8 +245,11 @@ def main(argv=None):
         "",
         f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
         "",
-        f"Compilation: {ahead.workers} programs compile ahead in threads while earlier ones are timed, so a compile "
-        "time here is wall time under that load (an upper bound of a lone compile; about 0 on a persistent-cache hit).",
+        f"Compilation: {ahead.workers} programs compile at once in threads"
+        + (", while earlier ones are timed (--overlap: the timings are perturbed)" if args.overlap else
+           ", all before the first timing (no compile runs beside a timed chunk)")
+        + "; a compile time here is wall time under that load (an upper bound of a lone compile; about 0 on a "
+        "persistent-cache hit).",
         "",
         table,
         "",

@@ -28,6 +28,9 @@ import _bench_util as bu  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_RUN = "not yet run"
+NOT_IMPLEMENTED = "not yet implemented"
+# Table 1's variants (experiments/studies.py) and their labels, in plotting order.
+BASELINE_LABELS = (("relara", "ReLara"), ("sac", "SAC"), ("td3", "TD3"), ("ppo", "PPO"), ("rnd", "RND"))
 
 # Our task -> the paper's name. RobotReach and RobotPush have no task in this project.
 PAPER_NAMES = {
@@ -298,11 +301,14 @@ def section_table1(results, data, doc_dir):
                 row += [fmt_task(task, s[0]) if s else NOT_RUN, fmt_task(task, s[1]) if s else NOT_RUN, paper[col]]
             if stats["relara"] or stats["sac"]:
                 png = f"table1_{task}.png"
-                plot_curves(os.path.join(doc_dir, "plots", png), f"{name}: ReLara vs SAC",
-                            [(label, data[(task, v)]) for v, label in (("relara", "ReLara"), ("sac", "SAC"))
-                             if (task, v) in data])
+                series = [(label, data[(task, v)]) for v, label in BASELINE_LABELS if (task, v) in data]
+                plot_curves(os.path.join(doc_dir, "plots", png), f"{name}: " + " vs ".join(lb for lb, _ in series),
+                            series)
                 plots.append(f"![{name}](plots/{png})")
-        row += [f"{NOT_RUN} ({paper[b]})" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
+        for b in ("TD3", "PPO", "RND"):
+            rows = data.get((task, b.lower())) if task not in MISSING_TASKS else None
+            row.append(f"{fmt_task(task, run_stats(rows)[0])} (paper {paper[b]})" if rows else f"{NOT_RUN} ({paper[b]})")
+        row += [f"{NOT_IMPLEMENTED} ({paper[b]})" for b in ("ROSA", "ExploRS")]
         row += [" / ".join(ended_chunks(data.get((task, v), [])) for v in ("relara", "sac"))
                 if task not in MISSING_TASKS else "–"]
         table.append(row)
@@ -310,8 +316,9 @@ def section_table1(results, data, doc_dir):
             "Ours: average episodic return over the whole of training (the mean over chunks of each run's "
             "`episode_return_mean`, then mean ± standard error across seeds, as the paper's Table 1), and the "
             "final return (the last 10% of training). The paper's MountainCar row is scaled by 1/100 (its "
-            "success reward is 100); ours is shown raw and /100. TD3, PPO, RND, ROSA and ExploRS are not "
-            "implemented in our engine; RobotReach and RobotPush have no task in this project. A return is "
+            "success reward is 100); ours is shown raw and /100. TD3, PPO and RND (`algo=td3|ppo|rnd`, CleanRL "
+            "defaults) show our whole-training figure beside the paper's; ROSA and ExploRS are not implemented "
+            "in our engine; RobotReach and RobotPush have no task in this project. A return is "
             "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
             "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
             "episodes, biased towards the episodes that end early.", "",

@@ -1,6 +1,6 @@
 """The paper-reproduction studies: one command per study, one compiled program per variant.
 
-    python experiments/studies.py table1  [--tasks ant_far mountain_car] [--seeds 5] [--total-steps 1e6]
+    python experiments/studies.py table1  [--tasks ant_far mountain_car] [--seeds 5] [--total-steps 1e6] [--variants relara sac td3 ppo rnd]
     python experiments/studies.py table2  # reward_agent.input = sa vs s
     python experiments/studies.py table3  # reward_agent.active = always / first_half / second_half
     python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
@@ -41,7 +41,8 @@ BETAS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
 # study -> list of (variant, overrides). `preset` is filled in per variant (the presets study sets its own).
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
-    "table1": [("relara", ["beta=0.2"]), ("sac", ["reward_agent=off"])],
+    "table1": [("relara", ["beta=0.2"]), ("sac", ["reward_agent=off"]), ("td3", ["algo=td3"]), ("ppo", ["algo=ppo"]),
+               ("rnd", ["algo=rnd"])],
     "table2": [("sa", ["beta=0.2", "reward_agent.input=sa"]), ("s", ["beta=0.2", "reward_agent.input=s"])],
     "table3": [(a, ["beta=0.2", f"reward_agent.active={a}"]) for a in ("always", "first_half", "second_half")],
     "table4": [("beta_sweep", ["beta=[" + ",".join(str(b) for b in BETAS) + "]"])],
@@ -56,7 +57,8 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
 }
 
 COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
-           "aggregate_steps_per_s", "episode_return_mean", "episode_return_std", "success_rate", "compile_s",
+           "aggregate_steps_per_s", "episode_return_mean", "episode_return_std", "success_rate", "episodes",
+           "episode_length_mean", "env_reward_per_step", "compile_s",
            "preset", "card", "date")
 
 
@@ -110,7 +112,7 @@ def prepare(config):
     import jax
 
     from relara_jax import runner
-    from relara_jax.relara import make_train
+    from relara_jax.algos import make_train
 
     trainer = make_train(config)
     runner.check_memory(trainer, jax.devices()[:1])

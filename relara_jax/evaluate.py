@@ -158,7 +158,7 @@ class EvalSetup:
 
 def setup(config) -> EvalSetup:
     """The task and networks exactly as the trainer builds them (nothing compiles)."""
-    from relara_jax.relara import make_train
+    from relara_jax.algos import make_train
 
     trainer = make_train(config)
     task = trainer.env.unwrapped  # the bare task, under the training wrappers
@@ -250,12 +250,12 @@ def summary_rows(config, runs, stats) -> list[dict[str, Any]]:
 
     rows = []
     for i, run in enumerate(runs):
-        seed, beta = config.grid[run]
+        seed, value = config.grid[run]
         returns = np.asarray(stats["return"][i], np.float64)
         rows.append({
             "run": int(run),
             "seed": int(seed),
-            "beta": float(beta),
+            config.row_key: float(value),  # "beta" for ReLara
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
             "success_rate": float(np.mean(stats["success"][i])),
@@ -265,10 +265,12 @@ def summary_rows(config, runs, stats) -> list[dict[str, Any]]:
     return rows
 
 
-def format_table(rows) -> str:
-    lines = [f"{'run':>4} {'seed':>5} {'beta':>6}  {'return (mean ± std)':>22}  {'success':>7}  {'length':>7}"]
+def format_table(rows, key: str = "beta") -> str:
+    """The evaluation table; `key` is the swept value's column (`config.row_key`)."""
+    width = max(6, len(key))
+    lines = [f"{'run':>4} {'seed':>5} {key:>{width}}  {'return (mean ± std)':>22}  {'success':>7}  {'length':>7}"]
     for r in rows:
-        lines.append(f"{r['run']:>4} {r['seed']:>5} {r['beta']:>6.3g}  {r['return_mean']:>11.3f} ± {r['return_std']:<8.3f}"
+        lines.append(f"{r['run']:>4} {r['seed']:>5} {r[key]:>{width}.3g}  {r['return_mean']:>11.3f} ± {r['return_std']:<8.3f}"
                      f"  {r['success_rate']:>7.2f}  {r['length_mean']:>7.1f}")
     return "\n".join(lines)
 
@@ -452,7 +454,7 @@ def _validate_runs(opts, config) -> list[int]:
     if runs == "all":
         return list(range(config.num_runs))
     runs = runs if isinstance(runs, list) else [runs]
-    grid = ", ".join(f"{i}: seed {s} beta {b:g}" for i, (s, b) in enumerate(config.grid))
+    grid = ", ".join(f"{i}: seed {s} {config.row_key} {b:g}" for i, (s, b) in enumerate(config.grid))
     if not runs or any(isinstance(r, bool) or not isinstance(r, int) or not 0 <= r < config.num_runs for r in runs) \
             or len(set(runs)) != len(runs):
         raise _config_error(f"runs must list distinct run indices of the sweep ({grid}); got {opts['runs']!r}")
@@ -486,8 +488,9 @@ def main(argv: list[str]) -> int:
     step = checkpoint.select_step(run_dir, opts["step"])
     runs = _validate_runs(opts, config)
     steps = _validate_steps(opts, run_dir, step) if opts["reward_map"] else [step]
-    if opts["reward_map"] and not config.reward_agent.enabled:
-        raise _config_error(f"run {run_dir} was trained without a reward agent (reward_agent.enabled=false): "
+    if opts["reward_map"] and (config.algo != "relara" or not config.reward_agent.enabled):
+        why = f"algo={config.algo}" if config.algo != "relara" else "reward_agent.enabled=false"
+        raise _config_error(f"run {run_dir} was trained without a reward agent ({why}): "
                             "there is no suggested reward to map")
     if opts["render"]:
         render.check_format(opts["format"])
@@ -517,7 +520,7 @@ def main(argv: list[str]) -> int:
         rows = summary_rows(config, runs, stats)
         print(f"evaluation of {run_dir} at env step {step} ({config.env}): {opts['episodes']} deterministic "
               f"episode(s) per run, eval_seed {opts['eval_seed']}")
-        print(format_table(rows))
+        print(format_table(rows, config.row_key))
         out = opts["out"] or os.path.join(run_dir, default_eval_name(step, runs, config.num_runs, opts))
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
         with open(out, "w") as f:

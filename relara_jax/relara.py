@@ -97,6 +97,53 @@ def _cond_or_zeros(pred, update, carry):
     return jax.lax.cond(pred, update, skip, carry)
 
 
+def episode_stats(env_state) -> dict:
+    """Sums over the envs of one vmapped step (the `EpisodeMetrics` wrapper's fields): the
+    episodes that ended, their returns, squared returns, lengths and successes, and the env
+    reward. Every trainer collects these per iteration and reduces them with `episode_summary`."""
+    m = env_state.metrics
+    return {
+        "episodes": jnp.sum(m["episode_done"]),
+        "return_sum": jnp.sum(m["episode_return"]),
+        "return_sq_sum": jnp.sum(m["episode_return"] ** 2),
+        "length_sum": jnp.sum(m["episode_length"]),
+        "success_sum": jnp.sum(m["episode_success"]),
+        "env_reward_sum": jnp.sum(env_state.reward),
+    }
+
+
+def episode_summary(stats: dict, num_envs: int) -> dict:
+    """A chunk's episode metrics per run from `episode_stats` leaves shaped [iterations, runs]
+    (one env step of `num_envs` envs per iteration): NaN where no episode ended."""
+    total = jax.tree.map(lambda x: jnp.sum(x, axis=0), stats)
+    episodes = total["episodes"]
+    safe = jnp.maximum(episodes, 1.0)
+    mean_return = total["return_sum"] / safe
+    return {
+        "episodes": episodes,
+        "episode_return_mean": jnp.where(episodes > 0, mean_return, jnp.nan),
+        "episode_return_std": jnp.where(
+            episodes > 0, jnp.sqrt(jnp.maximum(total["return_sq_sum"] / safe - mean_return**2, 0.0)), jnp.nan
+        ),
+        "episode_length_mean": jnp.where(episodes > 0, total["length_sum"] / safe, jnp.nan),
+        "success_rate": jnp.where(episodes > 0, total["success_sum"] / safe, jnp.nan),
+        "env_reward_per_step": total["env_reward_sum"] / (stats["episodes"].shape[0] * num_envs),
+    }
+
+
+def params_finite(tree) -> jax.Array:
+    """[R] booleans: every leaf of a run-batched pytree is finite in that run (the NaN guard)."""
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim))) for x in leaves]), axis=0)
+
+
+def matmul_precision(config: TrainConfig):
+    """The context of `config.matmul_precision` (none for "default")."""
+    if config.matmul_precision == "default":
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision(config.matmul_precision)
+
+
 def _masked_mean(values, mask, axis=0):
     mask = mask.astype(jnp.float32)
     return jnp.sum(values * mask, axis=axis) / jnp.maximum(jnp.sum(mask, axis=axis), 1.0)
@@ -256,15 +303,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             if use_reward_agent
             else None
         )
-        m = env_state.metrics
-        stats = {
-            "episodes": jnp.sum(m["episode_done"]),
-            "return_sum": jnp.sum(m["episode_return"]),
-            "return_sq_sum": jnp.sum(m["episode_return"] ** 2),
-            "length_sum": jnp.sum(m["episode_length"]),
-            "success_sum": jnp.sum(m["episode_success"]),
-            "env_reward_sum": jnp.sum(env_state.reward),
-        }
+        stats = episode_stats(env_state)
         if use_reward_agent:
             stats["suggestion_sum"] = jnp.sum(suggestion)
             stats["suggestion_sq_sum"] = jnp.sum(suggestion**2)
@@ -427,19 +466,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     def summarise(stats, metrics):
         """Per-run chunk summaries ([R] each) from per-iteration outputs."""
         total = jax.tree.map(lambda x: jnp.sum(x, axis=0), stats)  # [R]
-        episodes = total["episodes"]
-        safe = jnp.maximum(episodes, 1.0)
-        mean_return = total["return_sum"] / safe
-        out = {
-            "episodes": episodes,
-            "episode_return_mean": jnp.where(episodes > 0, mean_return, jnp.nan),
-            "episode_return_std": jnp.where(
-                episodes > 0, jnp.sqrt(jnp.maximum(total["return_sq_sum"] / safe - mean_return**2, 0.0)), jnp.nan
-            ),
-            "episode_length_mean": jnp.where(episodes > 0, total["length_sum"] / safe, jnp.nan),
-            "success_rate": jnp.where(episodes > 0, total["success_sum"] / safe, jnp.nan),
-            "env_reward_per_step": total["env_reward_sum"] / (stats["episodes"].shape[0] * c.num_envs),
-        }
+        out = episode_summary(stats, c.num_envs)
         if use_reward_agent:
             n = stats["episodes"].shape[0] * c.num_envs
             mean = total["suggestion_sum"] / n
@@ -461,25 +488,20 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
                 out[name] = _masked_mean(value, mask)
         return out
 
-    def params_finite(runs: RunState):
-        def finite(tree):
-            leaves = jax.tree.leaves(tree)
-            return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim))) for x in leaves]), axis=0)
-
-        out = {"policy_agent/params_finite": finite((runs.policy_agent.actor_params, runs.policy_agent.critic_params))}
+    def finite_flags(runs: RunState):
+        out = {"policy_agent/params_finite": params_finite((runs.policy_agent.actor_params, runs.policy_agent.critic_params))}
         if use_reward_agent:
-            out["reward_agent/params_finite"] = finite((runs.reward_agent.actor_params, runs.reward_agent.critic_params))
+            out["reward_agent/params_finite"] = params_finite((runs.reward_agent.actor_params, runs.reward_agent.critic_params))
         return out
 
     traces = {"chunk": 0}
 
     def chunk(state: TrainState):
         traces["chunk"] += 1
-        precision = contextlib.nullcontext() if c.matmul_precision == "default" else jax.default_matmul_precision(c.matmul_precision)
-        with precision:
+        with matmul_precision(c):
             state, (stats, metrics) = jax.lax.scan(iteration, state, None, length=c.iterations_per_chunk)
         summary = summarise(stats, metrics)
-        summary.update(params_finite(state.runs))
+        summary.update(finite_flags(state.runs))
         return state, summary
 
     return Trainer(

@@ -36,9 +36,10 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from relara_jax.algos import make_train
 from relara_jax.config import ConfigError, TrainConfig
 from relara_jax.recorder import MetricsRecorder, truncate_metrics
-from relara_jax.relara import Trainer, TrainState, make_train, run_keys
+from relara_jax.relara import Trainer, TrainState, run_keys
 
 
 class NonFiniteError(RuntimeError):
@@ -105,11 +106,18 @@ def check_memory(trainer: Trainer, devices) -> None:
     per_device = needed / len(devices)
     if per_device > 0.85 * free:
         c = trainer.config
+        if c.algo in ("relara", "sac"):
+            sizes = (f"buffer sizes {c.policy_agent.buffer_size} (policy agent) and {c.reward_agent.buffer_size} "
+                     "(reward agent)")
+            fix = "lower buffer_size"
+        elif c.algo == "td3":
+            sizes, fix = f"td3.buffer_size {c.td3.buffer_size}", "lower td3.buffer_size"
+        else:
+            sizes, fix = f"rollouts of ppo.num_steps {c.ppo.num_steps}", "lower ppo.num_steps or num_envs"
         raise ConfigError(
             f"the replay buffers need {needed / 2**30:.2f} GiB ({per_device / 2**30:.2f} GiB per device) for "
-            f"{c.num_runs} run(s) of {c.num_envs} envs with buffer sizes {c.policy_agent.buffer_size} (policy agent) "
-            f"and {c.reward_agent.buffer_size} (reward agent), but {devices[0].platform} has "
-            f"{free / 2**30:.2f} GiB free; lower buffer_size or run fewer runs"
+            f"{c.num_runs} run(s) of {c.num_envs} envs with {sizes}, but {devices[0].platform} has "
+            f"{free / 2**30:.2f} GiB free; {fix} or run fewer runs"
         )
 
 
@@ -123,15 +131,15 @@ def run_mesh(num_runs: int, devices=None) -> Mesh | None:
 def state_shardings(state_shape: TrainState, mesh: Mesh):
     runs = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec("runs")), state_shape.runs)
     counters = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), state_shape.counters)
-    return TrainState(runs=runs, counters=counters)
+    return state_shape.replace(runs=runs, counters=counters)  # any trainer's TrainState class
 
 
 def init_state(trainer: Trainer, mesh: Mesh | None) -> TrainState:
-    keys, betas = run_keys(trainer.config)
+    keys, values = run_keys(trainer.config)  # values: the swept hyperparameter (β for ReLara)
     if mesh is None:
-        return trainer.init(keys, betas)
-    shardings = state_shardings(jax.eval_shape(trainer.init, keys, betas), mesh)
-    return jax.jit(trainer.init, out_shardings=shardings)(keys, betas)
+        return trainer.init(keys, values)
+    shardings = state_shardings(jax.eval_shape(trainer.init, keys, values), mesh)
+    return jax.jit(trainer.init, out_shardings=shardings)(keys, values)
 
 
 def lower_chunk(trainer: Trainer, state: TrainState | None = None, mesh: Mesh | None = None):
@@ -163,11 +171,11 @@ def _finite_check(summary: dict[str, np.ndarray], config: TrainConfig, env_steps
             continue
         if bad.size:
             run = int(bad[0])
-            seed, beta = config.grid[run]
+            seed, value = config.grid[run]
             agent, quantity = name.split("/", 1)
             what = "parameters" if quantity == "params_finite" else quantity
             raise NonFiniteError(
-                f"non-finite {what} in the {agent.replace('_', ' ')} of run {run} (seed {seed}, beta {beta}) "
+                f"non-finite {what} in the {agent.replace('_', ' ')} of run {run} (seed {seed}, {config.row_key} {value}) "
                 f"in the chunk ending at env step {env_steps}; training stopped, earlier metrics and checkpoints are kept"
             )
 
@@ -176,11 +184,11 @@ def chunk_rows(summary: dict[str, np.ndarray], config: TrainConfig, chunk_index:
                seconds: float, wall: float) -> list[dict[str, Any]]:
     rows = []
     steps_per_second = config.chunk_steps / seconds
-    for run, (seed, beta) in enumerate(config.grid):
+    for run, (seed, value) in enumerate(config.grid):
         row = {
             "run": run,
             "seed": seed,
-            "beta": beta,
+            config.row_key: value,  # "beta" for ReLara
             "chunk": chunk_index,
             "env_steps": env_steps,
             "wall_time": wall,

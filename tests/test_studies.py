@@ -23,8 +23,8 @@ def test_table1_smoke_then_report(tmp_path):
             "reward_agent.batch_size=16", "policy_agent.burn_in=50", "reward_agent.burn_in=20",
             "policy_agent.buffer_size=1000", "reward_agent.buffer_size=1000",
             "env.overrides.episode_length=40"]  # short episodes, so that some end within 400 steps
-    argv = ["table1", "--tasks", "mountain_car", "--seeds", "2", "--total-steps", "400", "--extra", *tiny,
-            "--out", str(out)]
+    argv = ["table1", "--tasks", "mountain_car", "--seeds", "2", "--total-steps", "400", "--variants", "relara", "sac",
+            "--extra", *tiny, "--out", str(out)]
     assert studies.main(argv) == 0
     for variant in ("relara", "sac"):
         path = out / "table1" / f"mountain_car__{variant}.csv"

@@ -6,6 +6,7 @@ defaults:
   - preset: parallel
   - reward_agent: "on"
 
+algo: relara              # relara | sac (= reward_agent=off) | td3 | ppo | rnd (baselines: CleanRL defaults below)
 seed: 0                   # one seed or a list: seed=[0,1,2,3]
 beta: 0.2                 # weight of the suggested reward, in [0, 1]; a list sweeps it
 total_steps: 1000000      # env steps per run
@@ -56,3 +57,45 @@ reward_agent:
   policy_frequency: 2
   target_frequency: 1
   tau: 0.005
+
+# Baselines (algo=td3|ppo|rnd). Defaults: CleanRL's continuous-control scripts (see
+# relara_jax/config.py for the source of each). The swept value of each takes a list, like beta.
+td3:
+  exploration_noise: 0.1  # swept: td3.exploration_noise=[0.1,0.2]
+  learning_rate: 3.0e-4
+  batch_size: 256
+  buffer_size: 1000000
+  learning_starts: 25000
+  tau: 0.005
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_frequency: 2
+  hidden: [256, 256]
+
+ppo:
+  learning_rate: 3.0e-4   # swept for algo=ppo: ppo.learning_rate=[1e-4,3e-4]
+  num_steps: 2048         # rollout length per env; num_envs x num_steps transitions per update
+  anneal_lr: true
+  gae_lambda: 0.95
+  num_minibatches: 32
+  update_epochs: 10
+  norm_adv: true
+  clip_coef: 0.2
+  clip_vloss: true
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  target_kl: null
+  hidden: [64, 64]
+  normalize_obs: true
+  normalize_reward: true
+
+rnd:
+  int_coef: 1.0           # swept for algo=rnd: rnd.int_coef=[0.5,1.0]
+  ext_coef: 2.0
+  int_gamma: 0.99
+  update_proportion: 0.25
+  hidden: [256, 256]
+  features: 64
+  obs_norm_init_steps: 50
+  learning_rate: 1.0e-4

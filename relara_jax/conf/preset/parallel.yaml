@@ -11,3 +11,7 @@ policy_agent:
   batch_size: 1024
 reward_agent:
   batch_size: 1024
+td3:
+  batch_size: 1024      # as the SAC agents above
+ppo:
+  num_steps: 25         # 2048 envs x 25 steps = 51,200 transitions per update (2 per chunk), 32 minibatches of 1,600

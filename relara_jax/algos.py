@@ -1,0 +1,27 @@
+"""The algorithms behind `algo=`: one `make_train(config)` for all of them.
+
+- `relara` (default): ReLara, `relara_jax.relara`; `sac` is the same trainer without its
+  reward agent (`reward_agent=off`), the paper's SAC baseline.
+- `td3`: `relara_jax.td3`; `ppo`: `relara_jax.ppo`; `rnd`: `relara_jax.rnd` (RND on PPO).
+
+Every trainer has the same face (`init`, a jitted `chunk`, `buffer_bytes`, `traces`, `env`,
+`policy_networks`), so the runner, checkpoints, evaluation and the CLI drive them alike.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from relara_jax.config import ALGOS, ConfigError, TrainConfig
+
+MODULES = {"relara": "relara_jax.relara", "sac": "relara_jax.relara", "td3": "relara_jax.td3",
+           "ppo": "relara_jax.ppo", "rnd": "relara_jax.rnd"}
+assert set(MODULES) == set(ALGOS)
+
+
+def make_train(config: TrainConfig, task=None, episode_length: int | None = None):
+    """The trainer of `config.algo` (see each module for its algorithm and defaults)."""
+    if config.algo not in MODULES:
+        raise ConfigError(f"unknown algo {config.algo!r}; valid choices: {', '.join(MODULES)}")
+    module = importlib.import_module(MODULES[config.algo])
+    return module.make_train(config, task=task, episode_length=episode_length)
