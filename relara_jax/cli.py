@@ -47,11 +47,13 @@ def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
         import dataclasses
         import re
 
-        from relara_jax.config import PolicyAgentConfig, RewardAgentConfig
+        from relara_jax.config import PolicyAgentConfig, PPOConfig, RewardAgentConfig, RNDConfig, TD3Config
 
         match = re.search(r"override '([^']+)'", str(error))
         key = match.group(1) if match else ""
-        group = {"policy_agent": PolicyAgentConfig, "reward_agent": RewardAgentConfig}.get(key.split(".")[0])
+        groups = {"policy_agent": PolicyAgentConfig, "reward_agent": RewardAgentConfig, "td3": TD3Config,
+                  "ppo": PPOConfig, "rnd": RNDConfig}
+        group = groups.get(key.split(".")[0])
         if group is not None and "." in key:
             valid = [f.name for f in dataclasses.fields(group)]
             return f"unknown key {key!r}; valid keys under {key.split('.')[0]}: {', '.join(valid)}"

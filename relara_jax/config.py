@@ -344,8 +344,6 @@ class TrainConfig:
             raise ConfigError(f"unknown algo {self.algo!r}; valid choices: {', '.join(ALGOS)}")
         if self.algo not in ("relara", "sac") and self.betas != (0.2,):
             raise ConfigError(f"beta is ReLara's setting; algo={self.algo} sweeps {self.sweep_name}=[...] instead")
-        if self.algo == "sac" and self.reward_agent.enabled:
-            raise ConfigError("algo=sac is ReLara without its reward agent; it cannot take reward_agent=on")
         t, p, r = self.td3, self.ppo, self.rnd
 
         def check(key, value, ok, what):

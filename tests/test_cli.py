@@ -36,6 +36,16 @@ TINY = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "polic
         (["preset=fast"], "valid choices: paper, parallel"),
         (["env.overrides.thresh=2"], "valid keys: goal, threshold"),
         (["seed=[1,1]"], "repeated"),
+        (["algo=dqn"], "valid choices: relara, sac, td3, ppo, rnd"),
+        (["algo=td3", "beta=0.3"], "algo=td3 sweeps td3.exploration_noise"),
+        (["algo=td3", "td3.batch_size=0"], "td3.batch_size must be a positive integer"),
+        (["algo=td3", "num_envs=4", "td3.buffer_size=100", "td3.batch_size=256"], "larger than its buffer"),
+        (["algo=ppo", "ppo.learning_rate=[0.0003,-1]"], "ppo.learning_rate must be positive"),
+        (["algo=ppo", "preset=paper"], "e.g. chunk_steps=10240"),
+        (["algo=ppo", "num_envs=4", "chunk_steps=400", "ppo.num_steps=10", "ppo.num_minibatches=3"],
+         "must divide the rollout"),
+        (["algo=rnd", "rnd.update_proportion=0"], "rnd.update_proportion must be in (0, 1]"),
+        (["td3.noise=0.1"], "valid keys under td3: exploration_noise"),
     ],
 )
 def test_bad_settings_are_refused_with_one_clear_line(overrides, message):
@@ -53,6 +63,18 @@ def test_good_settings_compose_into_frozen_config():
     assert config.reward_agent.input == "s" and dict(config.env_overrides) == {"goal_reward": 50}
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.beta = 0.5  # frozen
+
+
+def test_baselines_sweep_their_main_hyperparameter_and_sac_is_relara_without_reward_agent():
+    td3 = compose(["algo=td3", "seed=[0,1]", "td3.exploration_noise=[0.1,0.3]"])
+    assert td3.grid == [(0, 0.1), (0, 0.3), (1, 0.1), (1, 0.3)] and td3.row_key == "exploration_noise"
+    assert td3.td3.batch_size == 1024  # the parallel preset's batch, as for the SAC agents
+    ppo = compose(["algo=ppo", "ppo.learning_rate=1e-4"])
+    assert ppo.sweep_values == (1e-4,) and ppo.num_runs == 1 and ppo.ppo.num_steps == 25
+    assert compose(["algo=rnd", "rnd.int_coef=[0.5,1.0]"]).grid == [(0, 0.5), (0, 1.0)]
+    sac = compose(["algo=sac", "reward_agent=off"])
+    assert not sac.reward_agent.enabled and sac.grid == [(0, 0.2)] and sac.row_key == "beta"
+    assert not compose(["algo=sac"]).reward_agent.enabled
 
 
 def test_replay_buffers_that_cannot_fit_are_refused_before_compiling():
