@@ -442,6 +442,11 @@ def plan_resume(run_dir: str, overrides: Mapping[str, Any] | None = None) -> Res
             f"resume cannot change total_steps of this run: reward_agent.active={new.reward_agent.active} switches the "
             "shaping at total_steps/2, which is compiled into the program"
         )
+    if new.total_steps != trained.total_steps and new.algo in ("ppo", "rnd") and new.ppo.anneal_lr:
+        raise ConfigError(
+            f"resume cannot change total_steps of this {new.algo} run: ppo.anneal_lr decays the learning rate to 0 over "
+            "total_steps, so a new total would change the schedule of the steps already trained"
+        )
     chunk = int(meta["chunk"])
     if new.num_chunks < chunk:
         raise ConfigError(

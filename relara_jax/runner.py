@@ -114,8 +114,9 @@ def check_memory(trainer: Trainer, devices) -> None:
             sizes, fix = f"td3.buffer_size {c.td3.buffer_size}", "lower td3.buffer_size"
         else:
             sizes, fix = f"rollouts of ppo.num_steps {c.ppo.num_steps}", "lower ppo.num_steps or num_envs"
+        storage = "the rollout storage needs" if c.algo in ("ppo", "rnd") else "the replay buffers need"
         raise ConfigError(
-            f"the replay buffers need {needed / 2**30:.2f} GiB ({per_device / 2**30:.2f} GiB per device) for "
+            f"{storage} {needed / 2**30:.2f} GiB ({per_device / 2**30:.2f} GiB per device) for "
             f"{c.num_runs} run(s) of {c.num_envs} envs with {sizes}, but {devices[0].platform} has "
             f"{free / 2**30:.2f} GiB free; {fix} or run fewer runs"
         )

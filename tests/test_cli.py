@@ -113,3 +113,25 @@ def test_cli_smoke_run_writes_its_run_directory(tmp_path, env):
         assert key in rows[-1], key
     header = (run_dir / "metrics.csv").read_text().splitlines()[0].split(",")
     assert "policy_agent/critic_loss" in header and len((run_dir / "metrics.csv").read_text().splitlines()) == 5
+
+
+BASELINE_TINY = {
+    "td3": ["td3.batch_size=8", "td3.buffer_size=400", "td3.learning_starts=8"],
+    "ppo": ["ppo.num_steps=10", "ppo.num_minibatches=2", "ppo.update_epochs=2"],
+    "rnd": ["ppo.num_steps=10", "ppo.num_minibatches=2", "ppo.update_epochs=2", "rnd.obs_norm_init_steps=2"],
+}
+
+
+@pytest.mark.parametrize("algo", sorted(BASELINE_TINY))
+def test_cli_smoke_run_of_each_baseline(tmp_path, algo):
+    result = run_cli([f"algo={algo}", "env=mountain_car", "seed=[0,1]", "run_name=smoke", "checkpoint_every=0",
+                      *TINY, *BASELINE_TINY[algo]], tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert f"algo={algo}" in result.stdout
+    config = json.loads((tmp_path / "smoke" / "config.json").read_text())
+    assert config["algo"] == algo
+    rows = [json.loads(line) for line in (tmp_path / "smoke" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 and {r["seed"] for r in rows} == {0, 1}
+    losses = [k for k in rows[-1] if k.endswith("loss")]
+    assert losses and all(r[k] == r[k] for r in rows for k in losses)  # present and not NaN
+    assert os.path.isdir(tmp_path / "smoke" / "checkpoints")
