@@ -8,9 +8,9 @@
 - `strong_types`: casts every leaf of a pytree to a strong dtype (Brax's `step` returns
   weak-typed float32 leaves where `reset` returns strong ones).
 - `run_header` / `versions` / `card_name`: the card, the date and the library versions of a run.
-- `CompileAhead`: compiles lowered programs in worker threads while the main thread runs
-  earlier ones (XLA releases the GIL while it compiles), so a study of many programs pays
-  for compilation roughly once instead of once per program.
+- `CompileAhead` / `compile_trainer`: compile trainers in worker threads while the main
+  thread runs earlier ones (XLA releases the GIL while it compiles), so a study of many
+  programs pays for compilation roughly once instead of once per program.
 - `write_section`: writes or replaces one named section of a Markdown file between
   `<!-- BEGIN name -->` and `<!-- END name -->`, so several scripts can share one document.
 
@@ -128,48 +128,68 @@ def time_jitted(fn: Callable[..., Any], *args: Any, warmup: int = 2, repeats: in
 
 
 class CompileAhead:
-    """Compiles lowered programs in a thread pool; `get(key)` waits for one.
+    """Runs a list of compile jobs (zero-argument callables) in a thread pool, ahead of use.
 
-        ahead = CompileAhead(workers=4)
-        ahead.submit("a", jax.jit(f).lower(x_spec))   # lower on the calling thread
-        compiled, seconds = ahead.get("a")            # seconds: wall time of that compile
+        ahead = CompileAhead([functools.partial(compile_trainer, c) for c in configs], workers=4)
+        for i in range(len(configs)):
+            (trainer, compiled, compile_s), job_s = ahead.get(i)  # waits; keeps `workers` more going
 
-    Lowering (tracing) stays on the caller's thread; only `Lowered.compile()` runs in the
-    pool. The seconds are measured under the load of the other compiles and runs, so they
-    are an upper bound of a lone compile. A failed compile re-raises in `get`.
+    `get(i)` first submits jobs up to `i + workers` (a window, so memory stays bounded), then
+    waits for job `i`; `prefetch(n)` submits the first `n` at once. XLA releases the GIL while
+    it compiles, so the pool works while the main thread trains or times. A job's seconds are
+    wall time under the load of the others: an upper bound of a lone compile. A failed job
+    re-raises in `get`.
     """
 
-    def __init__(self, workers: int = 4) -> None:
+    def __init__(self, jobs: Sequence[Callable[[], Any]], workers: int = 4) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
+        self.jobs = list(jobs)
         self.workers = max(1, int(workers))
         self.pool = ThreadPoolExecutor(self.workers, thread_name_prefix="compile")
-        self.futures: dict[Any, Any] = {}
+        self.futures: dict[int, Any] = {}
 
-    def submit(self, key: Any, lowered: Any) -> None:
-        def job():
-            t0 = time.perf_counter()
-            compiled = lowered.compile()
-            return compiled, time.perf_counter() - t0
+    def _timed(self, index: int):
+        t0 = time.perf_counter()
+        value = self.jobs[index]()
+        return value, time.perf_counter() - t0
 
-        self.futures[key] = self.pool.submit(job)
+    def prefetch(self, count: int) -> None:
+        """Submits every job below index `count` that is not submitted yet."""
+        for index in range(min(count, len(self.jobs))):
+            if index not in self.futures:
+                self.futures[index] = self.pool.submit(self._timed, index)
 
     def wait_all(self) -> None:
-        """Blocks until every submitted compile has finished (failures re-raise later, in `get`)."""
+        """Blocks until every submitted job has finished (failures re-raise later, in `get`)."""
         from concurrent.futures import wait
 
         wait(list(self.futures.values()))
 
-    def __contains__(self, key: Any) -> bool:
-        return key in self.futures
-
-    def get(self, key: Any) -> tuple[Any, float]:
-        return self.futures.pop(key).result()
+    def get(self, index: int) -> tuple[Any, float]:
+        self.prefetch(index + self.workers + 1)
+        return self.futures[index].result()
 
     def close(self, wait: bool = True) -> None:
-        """Cancels the compiles not yet started; with `wait`, waits for the running ones."""
+        """Cancels the jobs not yet started; with `wait`, waits for the running ones."""
         self.pool.shutdown(wait=wait, cancel_futures=True)
-        self.futures.clear()
+
+
+def compile_trainer(config, check_memory: bool = False):
+    """(trainer, compiled chunk, compile seconds) of `config`'s algorithm, compiled for a fresh
+    state (`runner.lower_chunk`), what `runner.train(config, trainer=, compiled=)` accepts.
+    With `check_memory`, buffers that cannot fit on the device are refused before compiling."""
+    import jax
+
+    from relara_jax import runner
+    from relara_jax.algos import make_train
+
+    trainer = make_train(config)
+    if check_memory:
+        runner.check_memory(trainer, jax.devices()[:1])
+    t0 = time.perf_counter()
+    compiled = runner.lower_chunk(trainer).compile()
+    return trainer, compiled, time.perf_counter() - t0
 
 
 class TraceCounter:

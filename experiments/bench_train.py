@@ -14,6 +14,7 @@ compile and the burn-in) and the median of `--repeats` chunks is reported. Write
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -52,8 +53,7 @@ def main(argv=None):
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
     import jax.numpy as jnp
 
-    from relara_jax import envs, runner
-    from relara_jax.algos import make_train
+    from relara_jax import envs
     from relara_jax.cli import compose
     from relara_jax.relara import run_keys
 
@@ -73,21 +73,8 @@ def main(argv=None):
                       "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
         return compose(items)
 
-    ahead = bu.CompileAhead(args.compile_workers)
     plan: list[tuple[str, object]] = []  # (label, config) in timing order, compiled ahead in threads
-
-    def prepare(config):
-        trainer = make_train(config)
-        t0 = time.perf_counter()
-        compiled = runner.lower_chunk(trainer).compile()
-        return trainer, compiled, time.perf_counter() - t0
-
-    class _Job:  # what CompileAhead compiles: build, lower and compile one trainer in the pool
-        def __init__(self, config):
-            self.config = config
-
-        def compile(self):
-            return prepare(self.config)
+    ahead = None  # the CompileAhead of the plan, made once the plan is complete
 
     def plan_trainer(label, config):
         plan.append((label, config))
@@ -95,10 +82,6 @@ def main(argv=None):
     def time_trainer(index):
         """The compiled chunk of plan[index]: one warm-up chunk, then the median of `repeats` chunks."""
         label, config = plan[index]
-        for ahead_index in range(index, min(len(plan), index + ahead.workers + 1)):
-            if ahead_index not in ahead and ahead_index not in started:
-                ahead.submit(ahead_index, _Job(plan[ahead_index][1]))
-                started.add(ahead_index)
         entry = {"label": label, "num_envs": config.num_envs, "grad_steps": config.grad_steps,
                  "batch": config.policy_agent.batch_size, "runs": config.num_runs,
                  "reward_agent": config.reward_agent.enabled, "matmul_precision": config.matmul_precision}
@@ -126,8 +109,6 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(results, f, indent=2)
         return entry
-
-    started: set[int] = set()
 
     def time_physics(num_envs, steps=100):
         task = envs.make(args.env)
@@ -188,10 +169,9 @@ def main(argv=None):
     results["physics_same_batch"] = physics
     print(json.dumps({"physics": physics}), flush=True)
     time_trainer_entries = []
-    for index in range(len(plan) if not args.overlap else min(len(plan), ahead.workers)):
-        ahead.submit(index, _Job(plan[index][1]))
-        started.add(index)
+    ahead = bu.CompileAhead([functools.partial(bu.compile_trainer, config) for _, config in plan], args.compile_workers)
     if not args.overlap:
+        ahead.prefetch(len(plan))
         ahead.wait_all()
         results["compile_wall_s"] = time.perf_counter() - start
     for index in range(len(plan)):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import os
@@ -106,24 +107,9 @@ def csv_path(args, study: str, task: str, variant: str) -> str:
     return os.path.join(args.out, study, f"{task}__{variant}.csv")
 
 
-def prepare(config):
-    """Builds and compiles one variant (in a compile thread; Hydra's compose stays on the main
-    thread): (config, trainer, compiled, seconds)."""
-    import jax
-
-    from relara_jax import runner
-    from relara_jax.algos import make_train
-
-    trainer = make_train(config)
-    runner.check_memory(trainer, jax.devices()[:1])
-    t0 = time.perf_counter()
-    compiled = runner.lower_chunk(trainer).compile()
-    return config, trainer, compiled, time.perf_counter() - t0
-
-
 def run_variant(args, study: str, task: str, variant: str, overrides: list[str], card: str,
                 prepared=None) -> dict[str, Any] | None:
-    """Trains one variant; `prepared` is what `prepare(overrides)` returned (compiled ahead)."""
+    """Trains one variant; `prepared` is (config, *`_bench_util.compile_trainer(config)`), compiled ahead."""
     from relara_jax import runner
     from relara_jax.cli import compose
 
@@ -209,39 +195,25 @@ def main(argv=None) -> int:
             if os.path.exists(csv_path(args, args.study, task, variant)):
                 print(f"[{args.study}] {task} {variant}: skipped (its CSV exists; --force re-runs it)", flush=True)
         todo = [t for t in todo if args.force or not os.path.exists(csv_path(args, args.study, *t[:2]))]
-    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile.
-    ahead = bu.CompileAhead(args.compile_workers) if args.compile_workers > 0 else None
-    submitted = 0
-
-    def top_up(running: int) -> None:
-        nonlocal submitted
-        while ahead is not None and submitted < len(todo) and submitted <= running + ahead.workers:
-            ahead.submit(submitted, _Deferred(compose(todo[submitted][2])))
-            submitted += 1
-
+    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile. Hydra's
+    # compose is not thread-safe, so every config is composed here, on the main thread.
+    configs = [compose(overrides) for _, _, overrides in todo]
+    ahead = None
+    if args.compile_workers > 0:
+        jobs = [functools.partial(bu.compile_trainer, config, check_memory=True) for config in configs]
+        ahead = bu.CompileAhead(jobs, args.compile_workers)
     try:
         for index, (task, variant, overrides) in enumerate(todo):
             if args.budget_min is not None and (time.perf_counter() - start) / 60 > args.budget_min:
                 print(f"[{args.study}] budget of {args.budget_min} min reached; the rest is left for the next call",
                       flush=True)
                 return 0
-            top_up(index)
-            prepared = ahead.get(index)[0] if ahead is not None else None
+            prepared = (configs[index], *ahead.get(index)[0]) if ahead is not None else None
             run_variant(args, args.study, task, variant, overrides, card, prepared=prepared)
     finally:
         if ahead is not None:
             ahead.close(wait=False)
     return 0
-
-
-class _Deferred:
-    """Looks like a `jax.stages.Lowered` to `CompileAhead`: `compile()` runs `prepare` in the pool."""
-
-    def __init__(self, config) -> None:
-        self.config = config
-
-    def compile(self):
-        return prepare(self.config)
 
 
 if __name__ == "__main__":

@@ -123,10 +123,10 @@ class RNDConfig:
 
 
 ALGOS = ("relara", "sac", "td3", "ppo", "rnd")
+# The swept field of each baseline's group (a tuple field: one value or a list of them).
 SWEPT_FIELDS = {"td3": "exploration_noise", "ppo": "learning_rate", "rnd": "int_coef"}
-# The hyperparameter that `algo` sweeps with vmap (one run per seed × value), and where it lives.
-SWEEPS = {"relara": "beta", "sac": "beta", "td3": "td3.exploration_noise", "ppo": "ppo.learning_rate",
-          "rnd": "rnd.int_coef"}
+# The hyperparameter that `algo` sweeps with vmap (one run per seed × value), as the CLI names it.
+SWEEPS = {"relara": "beta", "sac": "beta", **{group: f"{group}.{key}" for group, key in SWEPT_FIELDS.items()}}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,8 +169,7 @@ class TrainConfig:
     def sweep_values(self) -> tuple[float, ...]:
         if self.algo in ("relara", "sac"):
             return self.betas
-        group, key = self.sweep_name.split(".")
-        return getattr(getattr(self, group), key)
+        return getattr(getattr(self, self.algo), SWEPT_FIELDS[self.algo])
 
     @property
     def num_runs(self) -> int:
@@ -232,11 +231,11 @@ class TrainConfig:
             section = raw.get(group, {})
             if isinstance(section, Mapping):
                 section = dict(section)
-                swept = SWEPT_FIELDS[group]  # a tuple field: one value or a list of them
+                swept = SWEPT_FIELDS[group]
                 if swept in section and not isinstance(section[swept], (list, tuple)):
                     section[swept] = (section[swept],)
             raw[group] = _build(kind, section, group)
-        if raw.get("algo") == "sac":
+        if raw.get("algo", cls.algo) != "relara":  # only ReLara trains a reward agent (sac is ReLara without it)
             raw["reward_agent"] = dataclasses.replace(raw["reward_agent"], enabled=False)
         config = _build(cls, raw, None)
         config.validate()
@@ -316,13 +315,7 @@ class TrainConfig:
         for agent_name, agent in (("policy_agent", self.policy_agent), ("reward_agent", self.reward_agent)):
             if agent_name == "reward_agent" and not self.reward_agent.enabled:
                 continue
-            capacity = (agent.buffer_size // self.num_envs) * self.num_envs
-            if capacity == 0:
-                raise ConfigError(f"{agent_name}.buffer_size ({agent.buffer_size}) is smaller than num_envs ({self.num_envs})")
-            if agent.batch_size > capacity:
-                raise ConfigError(
-                    f"{agent_name}.batch_size ({agent.batch_size}) is larger than its buffer ({capacity} transitions)"
-                )
+            self._check_buffer(agent_name, agent.buffer_size, agent.batch_size)
             for key in ("actor_lr", "critic_lr", "alpha_lr", "tau"):
                 value = getattr(agent, key)
                 if not isinstance(value, (int, float)) or not value > 0 or (key == "tau" and value > 1):
@@ -338,6 +331,14 @@ class TrainConfig:
         if self.reward_agent.reward_scale <= 0:
             raise ConfigError(f"reward_agent.reward_scale must be positive, got {self.reward_agent.reward_scale!r}")
         self._validate_baselines()
+
+    def _check_buffer(self, prefix: str, buffer_size: int, batch_size: int) -> None:
+        """A replay buffer holds whole inserts of `num_envs` rows, and a batch must fit in it."""
+        capacity = (buffer_size // self.num_envs) * self.num_envs
+        if capacity == 0:
+            raise ConfigError(f"{prefix}.buffer_size ({buffer_size}) is smaller than num_envs ({self.num_envs})")
+        if batch_size > capacity:
+            raise ConfigError(f"{prefix}.batch_size ({batch_size}) is larger than its buffer ({capacity} transitions)")
 
     def _validate_baselines(self) -> None:
         if self.algo not in ALGOS:
@@ -372,19 +373,14 @@ class TrainConfig:
             ("rnd.learning_rate", r.learning_rate, positive),
         ]:
             check(key, value, *rule)
-        for key, swept in (("td3.exploration_noise", t.exploration_noise), ("ppo.learning_rate", p.learning_rate),
-                           ("rnd.int_coef", r.int_coef)):
-            if not swept:
-                raise ConfigError(f"{key} must name at least one value")
+        for group, key in SWEPT_FIELDS.items():
+            if not getattr(getattr(self, group), key):
+                raise ConfigError(f"{group}.{key} must name at least one value")
         for key, widths in (("td3.hidden", t.hidden), ("ppo.hidden", p.hidden), ("rnd.hidden", r.hidden)):
             if not widths or any(isinstance(w, bool) or not isinstance(w, int) or w <= 0 for w in widths):
                 raise ConfigError(f"{key} must be a list of positive integers, got {list(widths)}")
         if self.algo == "td3":
-            capacity = (t.buffer_size // self.num_envs) * self.num_envs
-            if capacity == 0:
-                raise ConfigError(f"td3.buffer_size ({t.buffer_size}) is smaller than num_envs ({self.num_envs})")
-            if t.batch_size > capacity:
-                raise ConfigError(f"td3.batch_size ({t.batch_size}) is larger than its buffer ({capacity} transitions)")
+            self._check_buffer("td3", t.buffer_size, t.batch_size)
         if self.algo in ("ppo", "rnd"):
             rollout = self.num_envs * p.num_steps
             if rollout % p.num_minibatches:

@@ -53,7 +53,7 @@ from flax import struct
 from relara_jax import buffer, envs
 from relara_jax.config import TrainConfig
 from relara_jax.losses import discount_mask
-from relara_jax.networks import MLPTrunk, TorchDense, TwinQ
+from relara_jax.networks import MLPTrunk, TanhGaussian, TorchDense, TwinQ
 from relara_jax.relara import (
     _adam,
     _adam_step,
@@ -93,12 +93,13 @@ class TD3Networks:
         return int(self.low.shape[0])
 
     @property
-    def scale(self):
-        return jnp.asarray((self.high - self.low) / 2.0, jnp.float32)
+    def head(self) -> TanhGaussian:
+        """The action bounds' tanh rescaling, shared with the SAC agents (its Gaussian is unused)."""
+        return TanhGaussian(self.low, self.high)
 
     @property
-    def bias(self):
-        return jnp.asarray((self.high + self.low) / 2.0, jnp.float32)
+    def scale(self):
+        return self.head.scale
 
     def init(self, key):
         """(actor_params, critic_params) of a fresh agent."""
@@ -109,13 +110,13 @@ class TD3Networks:
 
     def mode(self, actor_params, obs):
         """μ(s): the deterministic action, inside the bounds."""
-        return jnp.tanh(self.actor.apply(actor_params, obs)) * self.scale + self.bias
+        return self.head.mode(self.actor.apply(actor_params, obs))
 
     def clip(self, action):
         return jnp.clip(action, jnp.asarray(self.low), jnp.asarray(self.high))
 
     def uniform(self, key, shape):
-        return jax.random.uniform(key, tuple(shape) + self.low.shape, jnp.float32, self.low, self.high)
+        return self.head.uniform(key, shape)
 
 
 def td3_networks(obs_size: int, low, high, hidden: Sequence[int] = (256, 256)) -> TD3Networks:

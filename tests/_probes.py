@@ -60,7 +60,25 @@ def np_sample(params, obs, eps, low, high):
     return y * scale + bias, log_prob
 
 
-class TwoStateProbe(Env):
+class ProbeTask(Env):
+    """A pure-JAX task for tests: sizes as class attributes, actions in [-bound, bound], and
+    `start(obs)` for the reset state (no physics; `success` in info as the training wrappers expect)."""
+
+    observation_size, action_size, backend = 1, 1, "jax"
+    bound = 1.0
+
+    @property
+    def action_bounds(self):
+        return (np.full((self.action_size,), -self.bound, np.float32),
+                np.full((self.action_size,), self.bound, np.float32))
+
+    @staticmethod
+    def start(obs) -> State:
+        zero = jnp.zeros((), jnp.float32)
+        return State(None, obs, zero, zero, {}, {"success": zero})
+
+
+class TwoStateProbe(ProbeTask):
     """Reward 1 on every step; the observation, drawn at reset and then fixed, says whether
     the episode terminates after every step ([1]) or runs on until the time limit ([0]).
 
@@ -68,26 +86,8 @@ class TwoStateProbe(Env):
     goes through the truncation, and 1/(1 - γ(1 - 1/T)) when the limit T counts as terminal.
     """
 
-    @property
-    def observation_size(self):
-        return 1
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "jax"
-
-    @property
-    def action_bounds(self):
-        return np.full((1,), -1.0, np.float32), np.full((1,), 1.0, np.float32)
-
     def reset(self, rng):
-        obs = jax.random.bernoulli(rng, 0.5, (1,)).astype(jnp.float32)
-        zero = jnp.zeros((), jnp.float32)
-        return State(None, obs, zero, zero, {}, {"success": zero})
+        return self.start(jax.random.bernoulli(rng, 0.5, (1,)).astype(jnp.float32))
 
     def step(self, state, action):
         one = jnp.ones((), jnp.float32)
@@ -96,3 +96,19 @@ class TwoStateProbe(Env):
 
 def keys_of(key, n):
     return list(jax.random.split(key, n))
+
+
+def two_chunks_then_runner(trainer, config) -> dict:
+    """The smoke-sweep fixture of the trainer tests: a fresh state (`first`: its runs as NumPy),
+    two direct chunks (`traces_after_two`: traces counted after them, for the retrace guard),
+    then a whole `runner.train` of the config with the same trainer (`result`)."""
+    from relara_jax import runner
+    from relara_jax.relara import run_keys
+
+    state = trainer.init(*run_keys(config))
+    first = jax.tree.map(np.asarray, state.runs)
+    state, _ = trainer.chunk(state)
+    state, _ = trainer.chunk(state)
+    traces_after_two = trainer.traces["chunk"]
+    result = runner.train(config, write=False, trainer=trainer)
+    return dict(config=config, trainer=trainer, first=first, traces_after_two=traces_after_two, result=result)

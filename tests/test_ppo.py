@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
+from _probes import ProbeTask, two_chunks_then_runner
 
 from relara_jax import evaluate, ppo, runner
 from relara_jax.cli import compose
@@ -263,19 +263,13 @@ def test_networks_use_cleanrl_initialisation():
     assert not any(np.asarray(layer["bias"]).any() for layer in layers.values())
 
 
-class CutOrEnd(Env):
+class CutOrEnd(ProbeTask):
     """obs = [kind, step]; kind 1 terminates after 2 steps, kind 0 runs to the time limit. Reward 1."""
 
-    observation_size, action_size, backend = 2, 1, "jax"
-
-    @property
-    def action_bounds(self):
-        return np.full((1,), -0.1, np.float32), np.full((1,), 0.1, np.float32)
+    observation_size, bound = 2, 0.1
 
     def reset(self, rng):
-        obs = jnp.stack([jax.random.bernoulli(rng, 0.5).astype(jnp.float32), jnp.zeros(())])
-        zero = jnp.zeros((), jnp.float32)
-        return State(None, obs, zero, zero, {}, {"success": zero})
+        return self.start(jnp.stack([jax.random.bernoulli(rng, 0.5).astype(jnp.float32), jnp.zeros(())]))
 
     def step(self, state, action):
         obs = state.obs.at[1].add(1.0)
@@ -336,14 +330,7 @@ def replayed_final_values(networks, run, after, traj):
 @pytest.fixture(scope="module")
 def mountain_car():
     config = compose(TINY + ["env=mountain_car", "seed=[0,1]", "ppo.learning_rate=[3e-4,1e-3]"])
-    trainer = ppo.make_train(config)
-    state = trainer.init(*run_keys(config))
-    first = jax.tree.map(np.asarray, state.runs.policy_agent.actor_params)
-    state, _ = trainer.chunk(state)
-    state, _ = trainer.chunk(state)
-    traces_after_two = trainer.traces["chunk"]
-    result = runner.train(config, write=False, trainer=trainer)
-    return dict(config=config, trainer=trainer, first=first, traces_after_two=traces_after_two, result=result)
+    return two_chunks_then_runner(ppo.make_train(config), config)
 
 
 def check_rows(rows, config):
@@ -388,7 +375,7 @@ def test_second_chunk_does_not_trace_again(mountain_car):
 
 
 def test_two_seeds_start_from_different_parameters(mountain_car):
-    first = mountain_car["first"]  # runs: seed 0 (lr 3e-4, 1e-3), seed 1 (lr 3e-4, 1e-3)
+    first = mountain_car["first"].policy_agent.actor_params  # runs: seed 0 (lr 3e-4, 1e-3), seed 1 (lr 3e-4, 1e-3)
     kernels = [layer["kernel"] for layer in first["net"]["params"]["mean"].values()]
     assert all(not np.allclose(k[0], k[2]) for k in kernels)
     assert not np.allclose(first["obs_norm"].mean[0], first["obs_norm"].mean[2])  # different reset observations
@@ -400,21 +387,15 @@ def test_two_seeds_start_from_different_parameters(mountain_car):
 
 
 # -- learning (slow) -------------------------------------------------------------------------------
-class PointToOrigin(Env):
+class PointToOrigin(ProbeTask):
     """A 2-D point, started uniformly in [-1, 1]², moves by 0.1·action (action in [-1, 1]²) and
     is rewarded -|position|; 30 steps. Random actions return about -20; heading straight for
     the origin returns about -2."""
 
-    observation_size, action_size, backend = 2, 2, "jax"
-
-    @property
-    def action_bounds(self):
-        return np.full((2,), -1.0, np.float32), np.full((2,), 1.0, np.float32)
+    observation_size, action_size = 2, 2
 
     def reset(self, rng):
-        obs = jax.random.uniform(rng, (2,), jnp.float32, -1.0, 1.0)
-        zero = jnp.zeros((), jnp.float32)
-        return State(None, obs, zero, zero, {}, {"success": zero})
+        return self.start(jax.random.uniform(rng, (2,), jnp.float32, -1.0, 1.0))
 
     def step(self, state, action):
         obs = jnp.clip(state.obs + 0.1 * action, -2.0, 2.0)

@@ -11,10 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from _probes import two_chunks_then_runner
 
 from relara_jax import ppo, rnd, runner
 from relara_jax.cli import compose
-from relara_jax.relara import run_keys, select_run
+from relara_jax.relara import select_run
 
 TINY = ["algo=rnd", "num_envs=4", "ppo.num_steps=8", "ppo.num_minibatches=2", "ppo.update_epochs=2", "chunk_steps=64",
         "total_steps=128", "tensorboard=false", "progress=false"]
@@ -164,14 +165,7 @@ def test_combined_advantage_weights_both_parts(trajectory):
 @pytest.fixture(scope="module")
 def mountain_car():
     config = compose(TINY + ["env=mountain_car", "seed=[0,1]", "rnd.int_coef=[0.5,2.0]", "rnd.obs_norm_init_steps=3"])
-    trainer = rnd.make_train(config)
-    state = trainer.init(*run_keys(config))
-    first = jax.tree.map(np.asarray, state.runs)
-    state, _ = trainer.chunk(state)
-    state, _ = trainer.chunk(state)
-    traces_after_two = trainer.traces["chunk"]
-    result = runner.train(config, write=False, trainer=trainer)
-    return dict(config=config, trainer=trainer, first=first, traces_after_two=traces_after_two, result=result)
+    return two_chunks_then_runner(rnd.make_train(config), config)
 
 
 def check_rows(rows, config):

@@ -7,8 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import LinearTwinQ, TwoStateProbe, np_q
-from brax.envs.base import Env, State
+from _probes import LinearTwinQ, ProbeTask, TwoStateProbe, np_q
 
 from relara_jax import algos, runner, td3
 from relara_jax.cli import compose
@@ -265,7 +264,7 @@ def test_each_exploration_noise_gives_its_own_run(mountain_car):
 
 
 # -- learning (slow) ------------------------------------------------------------------------------------
-class PointToOrigin(Env):
+class PointToOrigin(ProbeTask):
     """A point on a line: x' = clip(x + 0.25·a, ±2), reward -|x'|, start x ~ U(±1), 16 steps.
 
     The best policy drives to 0 at full speed and stays: a = clip(-4x, ±1). Its return and the
@@ -273,26 +272,8 @@ class PointToOrigin(Env):
 
     speed, limit = 0.25, 2.0
 
-    @property
-    def observation_size(self):
-        return 1
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "jax"
-
-    @property
-    def action_bounds(self):
-        return np.full((1,), -1.0, np.float32), np.full((1,), 1.0, np.float32)
-
     def reset(self, rng):
-        obs = jax.random.uniform(rng, (1,), jnp.float32, -1.0, 1.0)
-        zero = jnp.zeros((), jnp.float32)
-        return State(None, obs, zero, zero, {}, {"success": zero})
+        return self.start(jax.random.uniform(rng, (1,), jnp.float32, -1.0, 1.0))
 
     def step(self, state, action):
         x = jnp.clip(state.obs + self.speed * jnp.clip(action, -1.0, 1.0), -self.limit, self.limit)
