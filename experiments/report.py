@@ -93,7 +93,13 @@ COMMANDS = {
     "table4": "python experiments/studies.py table4 --seeds 5 --total-steps 1e6",
     "quirks": "python experiments/studies.py quirks --seeds 5 --total-steps 1e6",
     "presets": "python experiments/studies.py presets --tasks mountain_car ant_far --seeds 5 --total-steps 102400",
+    "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
 }
+# Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
+# two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).
+FIELD_STAGES = (20_000, 100_000, 250_000, 500_000, 1_000_000)
+# Filled by `main`: {(study, task, variant): (study, variant)} of the cells that reuse another study's runs.
+ALIASED: dict[tuple[str, str, str], tuple[str, str]] = {}
 
 
 # -- reading ---------------------------------------------------------------------------------------
@@ -112,6 +118,8 @@ def load(results: str) -> dict[str, dict[tuple[str, str], list[dict]]]:
     """{study: {(task, variant): rows}} from `<results>/<study>/<task>__<variant>.csv`."""
     out: dict[str, dict[tuple[str, str], list[dict]]] = defaultdict(dict)
     for path in sorted(glob.glob(os.path.join(results, "*", "*__*.csv"))):
+        if path.endswith(".field.csv"):
+            continue
         study = os.path.basename(os.path.dirname(path))
         task, _, variant = os.path.basename(path)[:-4].partition("__")
         with open(path, newline="") as f:
@@ -120,6 +128,30 @@ def load(results: str) -> dict[str, dict[tuple[str, str], list[dict]]]:
         if rows:
             out[study][(task, variant)] = rows
     return out
+
+
+def resolve_aliases(data) -> dict[tuple[str, str, str], tuple[str, str]]:
+    """Fills each aliased (study, variant) of `studies.ALIASES` that has no CSV of its own with
+    the rows of the variant it reuses (`studies.py` trains it only once: same config). Returns
+    {(study, task, variant): (other study, other variant)} of the cells filled."""
+    import studies
+
+    filled = {}
+    for (study, variant), (other, other_variant) in studies.ALIASES.items():
+        for (task, v), rows in list(data.get(other, {}).items()):
+            if v == other_variant and (task, variant) not in data.get(study, {}):
+                data[study][(task, variant)] = rows
+                filled[(study, task, variant)] = (other, other_variant)
+    return filled
+
+
+def load_field(results: str) -> list[dict]:
+    """Figure 4's rows (`<results>/figure4/<task>__<variant>.field.csv`), numbers parsed."""
+    rows = []
+    for path in sorted(glob.glob(os.path.join(results, "figure4", "*.field.csv"))):
+        with open(path, newline="") as f:
+            rows += [{k: (v if k in ("variant", "task") else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+    return rows
 
 
 def load_meta(results: str, study: str, task: str, variant: str) -> dict:
@@ -254,25 +286,39 @@ def curve(rows, beta=None):
     return steps, means, ses
 
 
-def plot_curves(path, title, series):
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
-    for label, rows in series:
-        x, m, se = curve(rows)
-        ax.plot(x, m, label=label)
-        ax.fill_between(x, [a - b for a, b in zip(m, se, strict=True)], [a + b for a, b in zip(m, se, strict=True)], alpha=0.25)
+    return plt
+
+
+def _draw_curve(ax, rows, label=None):
+    """Mean ± s.e. of the episodic return across seeds, over env steps."""
+    x, m, se = curve(rows)
+    ax.plot(x, m, label=label)
+    ax.fill_between(x, [a - b for a, b in zip(m, se, strict=True)], [a + b for a, b in zip(m, se, strict=True)], alpha=0.25)
     ax.set_xlabel("env steps per run")
     ax.set_ylabel("episodic return")
-    ax.set_title(title)
-    ax.legend()
+
+
+def _save(plt, fig, path):
     fig.tight_layout()
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_curves(path, title, series):
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    for label, rows in series:
+        _draw_curve(ax, rows, label)
+    ax.set_title(title)
+    ax.legend()
+    _save(plt, fig, path)
 
 
 # -- sections --------------------------------------------------------------------------------------
@@ -328,9 +374,19 @@ def section_table1(results, data, doc_dir):
     return "\n".join(body)
 
 
+def alias_note(study: str) -> str:
+    reused = sorted({(v, other) for (s, _t, v), other in ALIASED.items() if s == study})
+    if not reused:
+        return ""
+    parts = [f"`{v}` reuses `{o[0]}/{o[1]}`" for v, o in reused]
+    return ("Reused runs: " + "; ".join(parts) + " (the same composed config, checked by `studies.py` before "
+            "it skips training; the runs are not repeated).")
+
+
 def _ablation(results, data, study, title, variants, paper, note, beta_mode=False):
     data = data.get(study, {})
     lines, cards = header_lines(results, study, data, COMMANDS[study])
+    note = " ".join(x for x in (note, alias_note(study)) if x)
     header = ["Task", "env steps/run"]
     for label in variants.values():
         header += [f"{label} ours", f"{label} paper"]
@@ -379,6 +435,7 @@ def section_table4(results, data, _doc_dir):
 def _comparison(results, data, study, title, variants, note):
     data = data.get(study, {})
     lines, cards = header_lines(results, study, data, COMMANDS[study])
+    note = " ".join(x for x in (note, alias_note(study)) if x)
     header = ["Task", "variant", "env steps/run", "return (whole training)", "return (final 10%)",
               "steps/s per run", "aggregate steps/s", "compile s", "train wall s"]
     table = []
@@ -421,9 +478,85 @@ def section_presets(results, data, _doc_dir):
                        "are chosen so that both train the same env steps).")
 
 
+def stage_rows(field, stages=FIELD_STAGES):
+    """{stage target: (env steps, rows)}: the recorded chunk nearest to each target."""
+    recorded = sorted({r["env_steps"] for r in field})
+    out = {}
+    for target in stages:
+        steps = min(recorded, key=lambda s: abs(s - target))
+        out[target] = (steps, [r for r in field if r["env_steps"] == steps])
+    return out
+
+
+def _field_curve(rows, key):
+    """Positions, and the mean over runs of `key` at each."""
+    positions = sorted({r["position"] for r in rows})
+    return positions, [sum(r[key] for r in rows if r["position"] == p) / max(1, sum(1 for r in rows if r["position"] == p))
+                       for p in positions]
+
+
+def plot_field(path, field, curve_rows):
+    plt = _pyplot()
+    stages = stage_rows(field)
+    fig = plt.figure(figsize=(12, 5.4), dpi=100)
+    grid = fig.add_gridspec(2, len(stages), height_ratios=(1.1, 1))
+    for i, (steps, rows) in enumerate(stages.values()):
+        ax = fig.add_subplot(grid[0, i])
+        x, lo = _field_curve(rows, "q10")
+        _, hi = _field_curve(rows, "q90")
+        _, mode = _field_curve(rows, "mode")
+        ax.fill_between(x, lo, hi, alpha=0.3, label="10-90% of draws")
+        ax.plot(x, mode, label="mode")
+        ax.axvline(0.45, color="k", lw=0.8, ls="--")
+        ax.set_ylim(-1.05, 1.05)
+        ax.set_title(f"{int(steps):,} steps", fontsize=9)
+        ax.set_xlabel("car position", fontsize=8)
+        if i == 0:
+            ax.set_ylabel("suggested reward")
+            ax.legend(fontsize=7, loc="lower left")
+    ax = fig.add_subplot(grid[1, :])
+    _draw_curve(ax, curve_rows)
+    for steps, _ in stages.values():
+        ax.axvline(steps, color="grey", lw=0.6, ls=":")
+    _save(plt, fig, path)
+
+
+def section_figure4(results, data, doc_dir):
+    study = data.get("figure4", {})
+    lines, cards = header_lines(results, "figure4", study, COMMANDS["figure4"])
+    field = load_field(results)
+    body = ["## Figure 4: the suggested reward over the MountainCar position", "", *lines, "",
+            "The reward agent's suggestion r_S(s, a) at 37 car positions from -1.2 to 0.6, velocity 0 and "
+            "action input 0 (the paper sets the action input to 0), at five stages of training: the recorded "
+            "chunk nearest to " + ", ".join(f"{s:,}" for s in FIELD_STAGES) + " env steps. Mode: the tanh of the "
+            "actor's Gaussian mean; band: the 10% and 90% quantiles of 256 draws from its policy (what the "
+            "policy agent's update samples). Both are averaged over seeds. The dashed line is the flag (0.45). "
+            "Below: the learning curve (mean ± s.e. across seeds), the stages dotted.", ""]
+    if not field or ("mountain_car", "relara") not in study:
+        body += [f"_{NOT_RUN}: the command above produces it._", ""]
+        return "\n".join(body)
+    png = "figure4_mountain_car.png"
+    plot_field(os.path.join(doc_dir, "plots", png), field, study[("mountain_car", "relara")])
+    header = ["stage (env steps)", "mode, x < -0.6", "mode, -0.6 <= x < 0.45", "mode, x >= 0.45 (flag)",
+              "10-90% band width (mean over x)"]
+    table = []
+    for steps, rows in stage_rows(field).values():
+        def region(lo, hi, rows=rows):
+            values = [r["mode"] for r in rows if lo <= r["position"] < hi]
+            return f"{sum(values) / len(values):+.3f}" if values else "–"
+
+        width = [r["q90"] - r["q10"] for r in rows]
+        table.append([f"{int(steps):,}", region(-9, -0.6), region(-0.6, 0.45), region(0.45, 9),
+                      f"{sum(width) / len(width):.3f}"])
+    body += [f"![Figure 4](plots/{png})", "", bu.markdown_table(header, table), "",
+             honesty(cards, results, "figure4"), ""]
+    return "\n".join(body)
+
+
 SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
-            ("results-quirks", section_quirks), ("results-presets", section_presets))
+            ("results-quirks", section_quirks), ("results-presets", section_presets),
+            ("results-figure4", section_figure4))
 
 
 def main(argv=None) -> int:
@@ -432,6 +565,8 @@ def main(argv=None) -> int:
     p.add_argument("--doc", default=os.path.join(ROOT, "docs", "results.md"))
     args = p.parse_args(argv)
     data = load(args.results)
+    ALIASED.clear()
+    ALIASED.update(resolve_aliases(data))
     doc_dir = os.path.dirname(os.path.abspath(args.doc))
     for name, make in SECTIONS:
         bu.write_section(args.doc, name, make(args.results, data, doc_dir), title="Paper-reproduction results")

@@ -6,6 +6,8 @@
     python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
     python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
     python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
+    python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
+    python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
 
 Every variant is composed with `relara_jax.cli.compose` (the same overrides as
 `python -m relara_jax.train`), trained once with all its seeds vmapped, and its metric rows
@@ -14,7 +16,10 @@ Every variant is composed with `relara_jax.cli.compose` (the same overrides as
 
 A variant whose CSV exists is skipped unless `--force`, so a study can be continued in a later
 session; rows are written to `<name>.csv.partial` while a variant trains and renamed at the end,
-so an interrupted variant is re-run from the start. `--budget-min` stops before starting a
+so an interrupted variant is re-run from the start. A variant whose composed config equals
+another study's variant (`ALIASES`: the R(s, a), "always" and default-quirks columns are Table 1's
+ReLara runs) is not trained again; `report.py` reads the other study's CSV, and the config is
+compared at run time, so a drifting alias runs instead of being reused. `--budget-min` stops before starting a
 variant once that many minutes have passed. `--extra key=value ...` is appended to every
 variant's overrides (it wins over the study's own settings). `experiments/report.py` turns the
 CSVs into docs/results.md.
@@ -55,7 +60,20 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # chunk_steps=10240 for the paper preset: with a total that is a multiple of 102400 (the parallel
     # preset's chunk) both presets train exactly the same env steps; the chunk size changes no maths.
     "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=10240"])],
+    # Figure 4: chunks of 10 iterations, so the suggestion field is recorded at 50 stages of 1M steps.
+    "figure4": [("relara", ["beta=0.2", "chunk_steps=20480"])],
 }
+# Studies that only make sense on some tasks (the default of --tasks for them).
+STUDY_TASKS = {"figure4": ("mountain_car",)}
+# (study, variant) -> (study, variant) whose runs it reuses when both compose to the same config.
+ALIASES = {("table2", "sa"): ("table1", "relara"), ("table3", "always"): ("table1", "relara"),
+           ("quirks", "default"): ("table1", "relara")}
+# Figure 4's grid: car positions over the whole track; velocity and action input 0.
+FIELD_POSITIONS = tuple(round(-1.2 + 0.05 * i, 4) for i in range(37))
+FIELD_QUANTILES = (0.1, 0.9)
+FIELD_SAMPLES = 256
+FIELD_COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "position", "mode", "mean", "q10",
+                 "q90")
 
 COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
            "aggregate_steps_per_s", "episode_return_mean", "episode_return_std", "success_rate", "episodes",
@@ -65,8 +83,9 @@ COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", choices=sorted(STUDIES))
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument("study", nargs="+", choices=sorted(STUDIES), help="one or more studies, trained task by task")
+    p.add_argument("--tasks", nargs="+", default=None, choices=TASKS,
+                   help="default: every task (a study bound to some tasks, figure4, keeps only those)")
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1, vmapped in one program")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
     p.add_argument("--preset", default="parallel", choices=("parallel", "paper"),
@@ -107,10 +126,47 @@ def csv_path(args, study: str, task: str, variant: str) -> str:
     return os.path.join(args.out, study, f"{task}__{variant}.csv")
 
 
+def make_field_probe(trainer):
+    """Figure 4: `probe(state) -> {name: [R, P]}`, the reward agent's suggestion at each of
+    `FIELD_POSITIONS` (velocity 0, action input 0): its mode (tanh of the Gaussian mean), and
+    the mean and the 10%/90% quantiles of `FIELD_SAMPLES` draws from its policy."""
+    import jax
+    import jax.numpy as jnp
+
+    from relara_jax.losses import reward_agent_obs
+
+    networks = trainer.reward_networks
+    if networks is None or trainer.config.env != "mountain_car":
+        raise ValueError("the suggestion field needs a reward agent on mountain_car")
+    positions = jnp.asarray(FIELD_POSITIONS, jnp.float32)
+    obs = jnp.stack([positions, jnp.zeros_like(positions)], axis=-1)  # (x, v = 0)
+    inputs = reward_agent_obs(obs, jnp.zeros((len(FIELD_POSITIONS), 1), jnp.float32),
+                              trainer.config.reward_agent.input == "sa")
+
+    def one_run(actor_params, key):
+        mode = networks.mode(actor_params, inputs)[:, 0]
+        keys = jax.random.split(key, FIELD_SAMPLES)
+        draws = jax.vmap(lambda k: networks.sample(actor_params, inputs, k)[0][:, 0])(keys)  # [S, P]
+        q = jnp.quantile(draws, jnp.asarray(FIELD_QUANTILES), axis=0)
+        return {"mode": mode, "mean": draws.mean(0), "q10": q[0], "q90": q[1]}
+
+    @jax.jit
+    def probe(state):
+        params = state.runs.reward_agent.actor_params
+        num_runs = jax.tree.leaves(params)[0].shape[0]
+        keys = jax.random.split(jax.random.key(12345), num_runs)
+        return jax.vmap(one_run)(params, keys)
+
+    return probe
+
+
 def run_variant(args, study: str, task: str, variant: str, overrides: list[str], card: str,
                 prepared=None) -> dict[str, Any] | None:
     """Trains one variant; `prepared` is (config, *`_bench_util.compile_trainer(config)`), compiled ahead."""
+    import numpy as np
+
     from relara_jax import runner
+    from relara_jax.algos import make_train
     from relara_jax.cli import compose
 
     path = csv_path(args, study, task, variant)
@@ -123,17 +179,29 @@ def run_variant(args, study: str, task: str, variant: str, overrides: list[str],
         config, trainer, compiled, compile_s = prepared
     else:
         config, trainer, compiled, compile_s = compose(overrides), None, None, None
+    probe, field_rows = None, []
+    if study == "figure4":
+        trainer = trainer or make_train(config)
+        probe = make_field_probe(trainer)
     date = bu.utc_now()
     partial = path + ".partial"
     handle = open(partial, "w", newline="")
     writer = csv.DictWriter(handle, fieldnames=COLUMNS, extrasaction="ignore")
     writer.writeheader()
 
-    def on_chunk(_index, _state, rows):
+    def on_chunk(_index, state, rows):
         for row in rows:
             writer.writerow({**{k: _clean(v) for k, v in row.items()}, "variant": variant, "task": task,
                              "compile_s": "", "preset": config.preset, "card": card, "date": date})
         handle.flush()
+        if probe is not None:
+            field = {k: np.asarray(v) for k, v in probe(state).items()}
+            for row in rows:
+                for p, position in enumerate(FIELD_POSITIONS):
+                    field_rows.append({"variant": variant, "task": task, "run": row["run"], "seed": row["seed"],
+                                       "beta": row["beta"], "chunk": row["chunk"], "env_steps": row["env_steps"],
+                                       "position": position,
+                                       **{k: round(float(field[k][row["run"], p]), 5) for k in ("mode", "mean", "q10", "q90")}})
 
     t0 = time.perf_counter()
     try:
@@ -159,6 +227,11 @@ def run_variant(args, study: str, task: str, variant: str, overrides: list[str],
     }
     with open(stem + ".json", "w") as f:
         json.dump(meta, f, indent=2, sort_keys=True, default=str)
+    if field_rows:
+        with open(stem + ".field.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=FIELD_COLUMNS)
+            w.writeheader()
+            w.writerows(field_rows)
     os.replace(partial, path)
 
     last = [r for r in result.rows if r["chunk"] == result.chunks_done - 1]
@@ -172,47 +245,86 @@ def run_variant(args, study: str, task: str, variant: str, overrides: list[str],
     return meta
 
 
+def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
+    """The other study's CSV this variant reuses: same composed config, and that CSV exists."""
+    from relara_jax.cli import compose
+
+    target = ALIASES.get((study, variant))
+    if target is None or not os.path.exists(csv_path(args, target[0], task, target[1])):
+        return None
+    other = dict(STUDIES[target[0]])[target[1]]
+    return csv_path(args, target[0], task, target[1]) if compose(overrides_for(args, task, other)) == config else None
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    variants = STUDIES[args.study]
-    if args.variants:
-        unknown = sorted(set(args.variants) - {v for v, _ in variants})
-        if unknown:
-            raise SystemExit(f"unknown variant(s) {unknown} for {args.study}; valid: {[v for v, _ in variants]}")
-        variants = [(v, o) for v, o in variants if v in args.variants]
+    chosen: dict[str, list[tuple[str, list[str]]]] = {}
+    for study in args.study:
+        variants = STUDIES[study]
+        if args.variants:
+            unknown = sorted(set(args.variants) - {v for s in args.study for v, _ in STUDIES[s]})
+            if unknown:
+                valid = sorted({v for s in args.study for v, _ in STUDIES[s]})
+                raise SystemExit(f"unknown variant(s) {unknown} for {' '.join(args.study)}; valid: {valid}")
+            variants = [(v, o) for v, o in variants if v in args.variants]
+        chosen[study] = variants
+    tasks = args.tasks or list(TASKS)
+    for study in args.study:  # a task-bound study (figure4) keeps only its tasks
+        if not any(t in STUDY_TASKS.get(study, TASKS) for t in tasks):
+            raise SystemExit(f"{study} runs only on {', '.join(STUDY_TASKS[study])}; got --tasks {' '.join(tasks)}")
+    def runs_on(study, task):
+        return task in STUDY_TASKS.get(study, TASKS)
+
     if args.dry_run:
-        for task in args.tasks:
-            for variant, extra in variants:
-                print(f"{task} {variant}: {' '.join(overrides_for(args, task, extra))}")
+        for task in tasks:
+            for study, variants in chosen.items():
+                for variant, extra in variants if runs_on(study, task) else ():
+                    print(f"{study} {task} {variant}: {' '.join(overrides_for(args, task, extra))}")
         return 0
     from relara_jax.cli import compose
 
     card = bu.card_name()
     start = time.perf_counter()
-    todo = [(task, variant, overrides_for(args, task, extra)) for task in args.tasks for variant, extra in variants]
-    if not args.force:
-        for task, variant, _ in todo:
-            if os.path.exists(csv_path(args, args.study, task, variant)):
-                print(f"[{args.study}] {task} {variant}: skipped (its CSV exists; --force re-runs it)", flush=True)
-        todo = [t for t in todo if args.force or not os.path.exists(csv_path(args, args.study, *t[:2]))]
-    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile. Hydra's
-    # compose is not thread-safe, so every config is composed here, on the main thread.
-    configs = [compose(overrides) for _, _, overrides in todo]
+    todo = []
+    for task in tasks:
+        for study, variants in chosen.items():
+            for variant, extra in variants if runs_on(study, task) else ():
+                if not args.force and os.path.exists(csv_path(args, study, task, variant)):
+                    print(f"[{study}] {task} {variant}: skipped (its CSV exists; --force re-runs it)", flush=True)
+                    continue
+                overrides = overrides_for(args, task, extra)
+                # Hydra's compose is not thread-safe, so every config is composed here, on the main thread.
+                config = compose(overrides)
+                reused = alias_of(args, study, task, variant, config)
+                if reused:
+                    print(f"[{study}] {task} {variant}: same config as {reused}; reused, not trained", flush=True)
+                    continue
+                todo.append((study, task, variant, overrides, config))
+    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile.
     ahead = None
     if args.compile_workers > 0:
-        jobs = [functools.partial(bu.compile_trainer, config, check_memory=True) for config in configs]
+        jobs = [functools.partial(bu.compile_trainer, item[-1], check_memory=True) for item in todo]
         ahead = bu.CompileAhead(jobs, args.compile_workers)
+    failed = []
     try:
-        for index, (task, variant, overrides) in enumerate(todo):
+        for index, (study, task, variant, overrides, config) in enumerate(todo):
             if args.budget_min is not None and (time.perf_counter() - start) / 60 > args.budget_min:
-                print(f"[{args.study}] budget of {args.budget_min} min reached; the rest is left for the next call",
+                print(f"[{study}] budget of {args.budget_min} min reached; the rest is left for the next call",
                       flush=True)
-                return 0
-            prepared = (configs[index], *ahead.get(index)[0]) if ahead is not None else None
-            run_variant(args, args.study, task, variant, overrides, card, prepared=prepared)
+                break
+            try:
+                prepared = (config, *ahead.get(index)[0]) if ahead is not None else None
+                run_variant(args, study, task, variant, overrides, card, prepared=prepared)
+            except Exception as error:  # noqa: BLE001 - one variant's failure must not lose the others
+                print(f"[{study}] {task} {variant}: FAILED: {type(error).__name__}: {str(error).splitlines()[0]}",
+                      flush=True)
+                failed.append(f"{study}/{task}/{variant}")
     finally:
         if ahead is not None:
             ahead.close(wait=False)
+    if failed:
+        print(f"failed variants: {', '.join(failed)}", flush=True)
+        return 1
     return 0
 
 

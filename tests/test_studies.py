@@ -57,3 +57,67 @@ def test_table1_smoke_then_report(tmp_path):
     assert ant.count("not yet run") >= 5 and "67.77 ± 4.30" in ant
     assert (doc.parent / "plots" / "table1_mountain_car.png").stat().st_size > 0
     assert text.count("not yet run") > 50  # tables 2-4, quirks, presets are all empty
+
+    # Several studies in one call: the R(s, a) and "always" columns reuse Table 1's ReLara runs
+    # (same config), Figure 4 trains and records the suggestion field at every chunk.
+    argv2 = ["table2", "table3", "figure4", "--tasks", "mountain_car", "--seeds", "2", "--total-steps", "400",
+             "--variants", "sa", "always", "relara", "--extra", *tiny, "--out", str(out)]
+    assert studies.main(argv2) == 0
+    assert not (out / "table2" / "mountain_car__sa.csv").exists()
+    assert not (out / "table3" / "mountain_car__always.csv").exists()
+    field = list(csv.DictReader((out / "figure4" / "mountain_car__relara.field.csv").open()))
+    assert len(field) == 2 * 2 * len(studies.FIELD_POSITIONS)  # chunks x seeds x positions
+    for r in field:
+        assert -1.0 <= float(r["q10"]) <= float(r["q90"]) <= 1.0 and -1.0 <= float(r["mode"]) <= 1.0
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    assert "`sa` reuses `table1/relara`" in text and "`always` reuses `table1/relara`" in text
+    table2 = text[text.index("<!-- BEGIN results-table2 -->"):text.index("<!-- END results-table2 -->")]
+    car2 = next(line for line in table2.splitlines() if line.startswith("| MountainCar (`mountain_car`)"))
+    assert float(car2.strip("|").split("|")[2].split()[0]) == float(cells[2].split()[0])  # Table 1's ReLara figure
+    assert "![Figure 4](plots/figure4_mountain_car.png)" in text
+    assert (doc.parent / "plots" / "figure4_mountain_car.png").stat().st_size > 0
+
+
+def test_alias_is_refused_when_the_configs_differ(tmp_path):
+    studies = _load("studies")
+    from relara_jax.cli import compose
+
+    args = studies.parse_args(["table2", "--tasks", "mountain_car", "--out", str(tmp_path)])
+    (tmp_path / "table1").mkdir()
+    (tmp_path / "table1" / "mountain_car__relara.csv").write_text("variant\n")
+    same = compose(studies.overrides_for(args, "mountain_car", dict(studies.STUDIES["table2"])["sa"]))
+    assert studies.alias_of(args, "table2", "mountain_car", "sa", same) == str(tmp_path / "table1" / "mountain_car__relara.csv")
+    assert studies.alias_of(args, "table2", "mountain_car", "sa", compose(studies.overrides_for(args, "mountain_car", ["beta=0.3"]))) is None
+    assert studies.alias_of(args, "table2", "mountain_car", "s", same) is None  # no alias declared
+
+
+def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from relara_jax import runner
+    from relara_jax.algos import make_train
+    from relara_jax.cli import compose
+    from relara_jax.relara import select_run
+
+    studies = _load("studies")
+    config = compose(["env=mountain_car", "seed=[0,1]", "num_envs=4", "chunk_steps=4", "policy_agent.buffer_size=64",
+                      "reward_agent.buffer_size=64", "policy_agent.batch_size=8", "reward_agent.batch_size=8",
+                      "reward_agent.width=16", "reward_agent.blocks=1", "policy_agent.hidden=[16,16]"])
+    trainer = make_train(config)
+    state = runner.init_state(trainer, None)
+    field = {k: np.asarray(v) for k, v in studies.make_field_probe(trainer)(state).items()}
+    positions = jnp.asarray(studies.FIELD_POSITIONS, jnp.float32)
+    inputs = jnp.stack([positions, jnp.zeros_like(positions), jnp.zeros_like(positions)], axis=-1)  # (x, v=0, a=0)
+    for run in range(2):
+        params = select_run(state.runs.reward_agent.actor_params, run)
+        mean, log_std = trainer.reward_networks.actor.apply(params, inputs)
+        np.testing.assert_allclose(field["mode"][run], np.tanh(np.asarray(mean[:, 0])), atol=1e-5)
+        # The sampled quantiles follow the tanh-Gaussian's: tanh(mean + std * z_q), z_0.1 = -1.2816.
+        for key, z in (("q10", -1.2816), ("q90", 1.2816)):
+            expected = np.tanh(np.asarray(mean[:, 0] + jnp.exp(log_std[:, 0]) * z))
+            np.testing.assert_allclose(field[key][run], expected, atol=0.12)
+    assert not np.allclose(field["mode"][0], field["mode"][1])  # two seeds, two reward agents
+    assert jax.tree.leaves(state.runs.reward_agent.actor_params)[0].shape[0] == 2
