@@ -3,31 +3,50 @@ plain SAC with the same budget is recorded beside it (the paper's point).
 
 Marked slow: run it deliberately with `pytest -m slow tests/test_learning.py`.
 
-Measured on the 2-core CPU (no GPU), seeds 0, 1, 2 vmapped in one program: with the budget
-below, ReLara takes about 225 s (about 20 s compile, 204 s training: 2,000 iterations of 256
-envs, 8 gradient steps of each agent at batch 256) and the whole test (ReLara, then SAC)
-took 6 min 59 s. THE TEST DOES NOT PASS: ReLara's final returns were [-14.2, 40.6, -18.1]
-(success rates 0.00, 0.70, 0.00): only seed 1 learns to reach the flag (it peaks at 100%
-success, 79-85 return, around 360k-410k env steps, then degrades); seeds 0 and 2 reach the
-flag once or twice early on and then settle on small actions. Plain SAC (`reward_agent=off`)
-with the same budget does not solve it either: final returns [-13.7, -13.7, -13.7], success
-rate 0 in every seed (SAC's chunk-by-chunk curve was not inspected). Other processes shared
-the 2 cores during these measurements, so wall times vary by up to about 2x.
+The budget: 16 envs, 2 gradient steps of each agent per iteration (1/8 gradient step per env
+step), 160,000 env steps per run, seeds 0, 1, 2 vmapped in one program. Measured on the
+2-core CPU (no GPU): ReLara alone took 283 s in a standalone run (18 s compile, 249 s
+training: 10,000 iterations, about 20,000 gradient steps of each agent at batch 256; about
+12 ms per gradient step of both agents over the 3 seeds). The whole test (ReLara, then SAC) passed
+in 6 min 14 s. ReLara's final returns were [93.8, -13.9, 85.8] (success rates 1.00, 0.00,
+1.00). Plain SAC (`reward_agent=off`) with the same budget does not solve it: final
+returns [-0.80, -0.80, -0.78], success rate 0 in every seed (it settles on near-zero
+actions; its chunk-by-chunk curve was not inspected). The runs are deterministic on this
+machine: reruns reproduced every chunk to the printed precision.
 
-This is the best of twelve budgets tried in one ~75-minute search (five of them stopped
-early once they were clearly failing; the runs are deterministic, so the numbers above reproduce).
-What mattered: a faster α (alpha_lr 3e-3; at 1e-4 the policy stays uniform and i.i.d.
-uniform actions never reach the flag), a short burn-in (10 iterations) so that exploration
-comes from the policy network, and a reward agent that stays structured (entropy off, a
-small actor_lr): with the default autotuned reward agent the suggested reward stays uniform
-noise (std 0.58), and with entropy off at the default actor_lr it saturates at +1 everywhere
-within ~200k steps; either way the policy agent learns to stand still. Which seeds succeed
-depends on the random reward field of each seed, so no budget found solves 2 of 3.
+Departures from the paper (Table 5), stated plainly:
+- Smaller networks: the policy agent's MLPs are 64-64 (paper 256-256), the reward agent's
+  residual trunk is width 64 with 2 blocks (paper 256 with 3). At the paper's sizes a
+  gradient step costs about 10x more on this CPU (115 ms vs 12 ms).
+- 16 envs and 2 gradient steps per iteration: 1/8 of the paper's update-to-data ratio,
+  and 160k env steps instead of 1M, so each agent gets about 20k gradient steps, not 1M.
+- The policy agent's alpha_lr is 3e-3 (paper 1e-4), scaled for those ~50x fewer updates;
+  at 1e-4 α stays near 1 and the policy stays near uniform (earlier search).
+- Buffers hold 400k transitions (paper 1M); they never fill in 160k steps, so this is
+  the same.
+Everything else is the paper's: batch 256, actor/critic lr 3e-4/1e-3, policy frequency 2,
+target frequency 1, tau 0.005, burn-in 10,000 (policy agent) and 5,000 (reward agent),
+β = 0.2, γ = 0.99. The reward agent has no maximum-entropy term (`reward_agent.entropy=off`,
+paper Table 5; the repository default, autotune, is the authors' run script).
 
-Caveat: this budget departs from the paper's reward agent. With entropy off and actor_lr 1e-5
-the reward agent barely learns, so its suggestion is close to a fixed random reward field;
-seed 1's success is therefore not evidence for ReLara as specified. The GPU study (Table 1,
-docs/results.md) is where ReLara runs with its own settings.
+How this budget was found: an earlier ~75-minute search of twelve budgets at 256 envs x 8
+gradient steps (1/32 gradient step per env step, 512k steps, so only about 2 episodes per
+env) solved at most 1 of 3 seeds, and only by nearly freezing the reward agent
+(actor_lr 1e-5). This search first measured a gradient step's cost (12 ms for both agents
+over 3 seeds at batch 256 with these networks; 40-55 ms at batch 1024, which the default
+`parallel` preset sets unless batch_size is given) and sized the budget from that. The
+first budget tried at 16 envs x 2 gradient steps, with the paper's reward agent, passed.
+
+Caveat: the margin is thin in training length. The same program run longer, to 208k steps
+(every chunk up to 160k the same), gives ReLara [86.3, -13.4, 81.3] at 176k (success 0.94,
+0.00, 0.91: still passing), then [32.5, -13.5, -1.4] at 192k and [9.9, -13.5, 31.4] at
+208k (failing). Seed 2 first reaches the flag reliably only in the last chunk (144k-160k).
+What the suggested reward did (chunk mean of the collected suggestion): in seed 1 it
+settled near +0.35 (std 0.04) from about 32k steps on, and that policy settled on small
+actions that never reach the flag. In seed 2 it stayed near -0.43 until the flag was
+found. After 176k it drifts towards +1 everywhere (seed 2: +1.00, std 0.00 at 192k) and
+success falls. That fits a constant positive suggestion making episode termination
+costly and a negative one acting as a step penalty, but this was not tested further.
 """
 
 import numpy as np
@@ -37,12 +56,10 @@ from relara_jax import runner
 from relara_jax.cli import compose
 
 BUDGET = [
-    "env=mountain_car", "seed=[0,1,2]", "num_envs=256", "grad_steps=8", "chunk_steps=51200", "total_steps=512000",
+    "env=mountain_car", "seed=[0,1,2]", "num_envs=16", "grad_steps=2", "chunk_steps=16000", "total_steps=160000",
     "policy_agent.batch_size=256", "reward_agent.batch_size=256", "policy_agent.hidden=[64,64]", "reward_agent.width=64",
-    "reward_agent.blocks=2", "policy_agent.alpha_lr=3e-3", "policy_agent.target_entropy=0.4", "reward_agent.entropy=off",
-    "reward_agent.actor_lr=1e-5", "policy_agent.burn_in=2560", "reward_agent.burn_in=2560", "policy_agent.tau=0.02",
-    "reward_agent.tau=0.02", "beta=0.5", "policy_agent.buffer_size=300000", "reward_agent.buffer_size=300000",
-    "progress=false", "tensorboard=false",
+    "reward_agent.blocks=2", "policy_agent.alpha_lr=3e-3", "reward_agent.entropy=off",
+    "policy_agent.buffer_size=400000", "reward_agent.buffer_size=400000", "progress=false", "tensorboard=false",
 ]
 
 
