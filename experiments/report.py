@@ -295,10 +295,10 @@ def _pyplot():
     return plt
 
 
-def _draw_curve(ax, rows, label=None):
+def _draw_curve(ax, rows, label=None, marker=None):
     """Mean ± s.e. of the episodic return across seeds, over env steps."""
     x, m, se = curve(rows)
-    ax.plot(x, m, label=label)
+    ax.plot(x, m, label=label, marker=marker, markersize=3)
     ax.fill_between(x, [a - b for a, b in zip(m, se, strict=True)], [a + b for a, b in zip(m, se, strict=True)], alpha=0.25)
     ax.set_xlabel("env steps per run")
     ax.set_ylabel("episodic return")
@@ -330,7 +330,7 @@ def section_table1(results, data, doc_dir):
     header = ["Task", "env steps/run", "ReLara ours (whole training)", "ReLara ours (final 10%)", "ReLara paper",
               "SAC ours (whole training)", "SAC ours (final 10%)", "SAC paper"]
     header += [f"{b} ours (paper)" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
-    header += ["run-chunks with an ended episode (ReLara / SAC)"]
+    header += ["run-chunks with an ended episode (" + " / ".join(lb for _, lb in BASELINE_LABELS) + ")"]
     table = []
     plots = []
     for task in TASKS + MISSING_TASKS:
@@ -353,9 +353,13 @@ def section_table1(results, data, doc_dir):
                 plots.append(f"![{name}](plots/{png})")
         for b in ("TD3", "PPO", "RND"):
             rows = data.get((task, b.lower())) if task not in MISSING_TASKS else None
-            row.append(f"{fmt_task(task, run_stats(rows)[0])} (paper {paper[b]})" if rows else f"{NOT_RUN} ({paper[b]})")
+            if rows:
+                whole, final, _ = run_stats(rows)
+                row.append(f"{fmt_task(task, whole)}; final {fmt_task(task, final)} (paper {paper[b]})")
+            else:
+                row.append(f"{NOT_RUN} ({paper[b]})")
         row += [f"{NOT_IMPLEMENTED} ({paper[b]})" for b in ("ROSA", "ExploRS")]
-        row += [" / ".join(ended_chunks(data.get((task, v), [])) for v in ("relara", "sac"))
+        row += [" / ".join(ended_chunks(data.get((task, v), [])) for v, _ in BASELINE_LABELS)
                 if task not in MISSING_TASKS else "–"]
         table.append(row)
     body = ["## Table 1: ReLara vs the baselines", "", *lines, "",
@@ -363,7 +367,7 @@ def section_table1(results, data, doc_dir):
             "`episode_return_mean`, then mean ± standard error across seeds, as the paper's Table 1), and the "
             "final return (the last 10% of training). The paper's MountainCar row is scaled by 1/100 (its "
             "success reward is 100); ours is shown raw and /100. TD3, PPO and RND (`algo=td3|ppo|rnd`, CleanRL "
-            "defaults) show our whole-training figure beside the paper's; ROSA and ExploRS are not implemented "
+            "defaults) show our whole-training and final figures beside the paper's; ROSA and ExploRS are not implemented "
             "in our engine; RobotReach and RobotPush have no task in this project. A return is "
             "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
             "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
@@ -515,7 +519,7 @@ def plot_field(path, field, curve_rows):
             ax.set_ylabel("suggested reward")
             ax.legend(fontsize=7, loc="lower left")
     ax = fig.add_subplot(grid[1, :])
-    _draw_curve(ax, curve_rows)
+    _draw_curve(ax, curve_rows, marker="o")  # returns exist only where episodes ended: show single points
     for steps, _ in stages.values():
         ax.axvline(steps, color="grey", lw=0.6, ls=":")
     _save(plt, fig, path)
