@@ -78,7 +78,11 @@ FIELD_COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps",
 COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
            "aggregate_steps_per_s", "episode_return_mean", "episode_return_std", "success_rate", "episodes",
            "episode_length_mean", "env_reward_per_step", "compile_s",
-           "preset", "card", "date")
+           "preset", "card", "date",
+           # SAC-family diagnostics (empty for the other algorithms): α and entropy of each agent,
+           # and the suggested reward collected in the chunk.
+           "policy_agent/alpha", "policy_agent/entropy", "reward_agent/alpha", "reward_agent/entropy",
+           "collected_suggestion_mean", "collected_suggestion_std")
 
 
 def parse_args(argv=None):

@@ -33,6 +33,8 @@ def test_table1_smoke_then_report(tmp_path):
         assert len(rows) == 2 * 2  # 2 chunks x 2 seeds
         assert {r["seed"] for r in rows} == {"0", "1"} and all(float(r["compile_s"]) > 0 for r in rows)
         assert all(r["episode_return_mean"] != "" for r in rows)
+        assert 0 < float(rows[-1]["policy_agent/alpha"]) <= 1  # α is kept: it explains SAC-family results
+        assert (rows[-1]["reward_agent/alpha"] != "") == (variant == "relara")
     # A second call skips the existing variants (a study continues where it stopped).
     mtime = (out / "table1" / "mountain_car__sac.csv").stat().st_mtime_ns
     assert studies.main(argv) == 0
