@@ -94,6 +94,7 @@ COMMANDS = {
     "quirks": "python experiments/studies.py quirks --seeds 5 --total-steps 1e6",
     "presets": "python experiments/studies.py presets --tasks mountain_car ant_far --seeds 5 --total-steps 102400",
     "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
+    "alpha": "python experiments/studies.py alpha --seeds 5 --total-steps 1e6",
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
 # two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).
@@ -482,6 +483,43 @@ def section_presets(results, data, _doc_dir):
                        "are chosen so that both train the same env steps).")
 
 
+def final_value(rows, key):
+    """Mean over runs of `key` in each run's last chunk (NaN when absent)."""
+    values = _finite([chunks[-1].get(key) for chunks in by_run(rows).values()])
+    return sum(values) / len(values) if values else float("nan")
+
+
+def section_alpha(results, data, _doc_dir):
+    study, table1 = data.get("alpha", {}), data.get("table1", {})
+    lines, cards = header_lines(results, "alpha", study, COMMANDS["alpha"])
+    columns = (("SAC, α lr 1e-4 (Table 1)", table1, "sac"), ("SAC, α lr 3e-3", study, "sac"),
+               ("ReLara, α lr 1e-4 (Table 1)", table1, "relara"), ("ReLara, α lr 3e-3", study, "relara"),
+               ("ReLara, α lr 3e-3, reward agent without entropy", study, "relara_ra_no_entropy"))
+    header = ["Task"] + [label for label, _, _ in columns] + ["policy agent's α at the end (3e-3: SAC / ReLara / ReLara, RA without entropy)"]
+    table = []
+    for task in TASKS:
+        row = [f"`{task}`"]
+        for _, source, variant in columns:
+            rows = source.get((task, variant))
+            if rows:
+                whole, final, _ = run_stats(rows)
+                row.append(f"{fmt_task(task, whole)}; final {fmt_task(task, final)}")
+            else:
+                row.append(NOT_RUN)
+        alphas = [final_value(study[(task, v)], "policy_agent/alpha") if (task, v) in study else float("nan")
+                  for v in ("sac", "relara", "relara_ra_no_entropy")]
+        row.append(" / ".join("–" if a != a else f"{a:.3g}" for a in alphas))
+        table.append(row)
+    note = ("Not in the paper. The default preset makes about 5,950 gradient steps per agent in 1M env steps; "
+            "an Adam step moves log α by about the learning rate, so at the paper's `alpha_lr` 1e-4 α can fall "
+            "only from 1 to about 0.55 (measured: 0.59 at 1M env steps in the CLI run of `ant_far`), and the "
+            "entropy bonus outweighs sparse rewards of at most 1 per step. This study trains the SAC-family "
+            "agents of Table 1 again with `alpha_lr` 3e-3 (policy agent; the reward agent's too, or the paper's "
+            "reward agent without an entropy term), everything else equal. Returns: whole training; final 10%.")
+    return "\n".join(["## The entropy coefficient's learning rate at the default preset", "", *lines, "", note, "",
+                      bu.markdown_table(header, table), "", honesty(cards, results, "alpha"), ""])
+
+
 def stage_rows(field, stages=FIELD_STAGES):
     """{stage target: (env steps, rows)}: the recorded chunk nearest to each target."""
     recorded = sorted({r["env_steps"] for r in field})
@@ -560,7 +598,7 @@ def section_figure4(results, data, doc_dir):
 SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
-            ("results-figure4", section_figure4))
+            ("results-figure4", section_figure4), ("results-alpha", section_alpha))
 
 
 def main(argv=None) -> int:

@@ -6,6 +6,7 @@
     python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
     python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
     python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
+    python experiments/studies.py alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
     python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
     python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
 
@@ -60,6 +61,12 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # chunk_steps=10240 for the paper preset: with a total that is a multiple of 102400 (the parallel
     # preset's chunk) both presets train exactly the same env steps; the chunk size changes no maths.
     "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=10240"])],
+    # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
+    # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
+    # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).
+    "alpha": [("sac", ["reward_agent=off", "policy_agent.alpha_lr=3e-3"]),
+              ("relara", ["beta=0.2", "policy_agent.alpha_lr=3e-3", "reward_agent.alpha_lr=3e-3"]),
+              ("relara_ra_no_entropy", ["beta=0.2", "policy_agent.alpha_lr=3e-3", "reward_agent.entropy=off"])],
     # Figure 4: chunks of 10 iterations, so the suggestion field is recorded at 50 stages of 1M steps.
     "figure4": [("relara", ["beta=0.2", "chunk_steps=20480"])],
 }

@@ -59,6 +59,10 @@ def test_table1_smoke_then_report(tmp_path):
     assert ant.count("not yet run") >= 5 and "67.77 ± 4.30" in ant
     assert (doc.parent / "plots" / "table1_mountain_car.png").stat().st_size > 0
     assert text.count("not yet run") > 50  # tables 2-4, quirks, presets are all empty
+    alpha = text[text.index("<!-- BEGIN results-alpha -->"):text.index("<!-- END results-alpha -->")]
+    car_alpha = next(line for line in alpha.splitlines() if line.startswith("| `mountain_car`"))
+    assert car_alpha.split("|")[2].strip().startswith(cells[5].split()[0])  # Table 1's SAC beside the α study
+    assert car_alpha.split("|")[3].strip() == "not yet run"
 
     # Several studies in one call: the R(s, a) and "always" columns reuse Table 1's ReLara runs
     # (same config), Figure 4 trains and records the suggestion field at every chunk.
