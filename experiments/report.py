@@ -520,6 +520,30 @@ def section_alpha(results, data, _doc_dir):
                       bu.markdown_table(header, table), "", honesty(cards, results, "alpha"), ""])
 
 
+def section_wallclock(results, data, _doc_dir):
+    """Every trained variant's wall clock next to its env steps, from the JSON sidecars."""
+    header = ["study", "task", "variant", "card", "runs", "env steps per run", "train s", "compile s",
+              "env steps/s per run", "aggregate env steps/s"]
+    table = []
+    for path in sorted(glob.glob(os.path.join(results, "*", "*__*.json"))):
+        study = os.path.basename(os.path.dirname(path))
+        task, _, variant = os.path.basename(path)[:-5].partition("__")
+        meta = load_meta(results, study, task, variant)
+        if not meta.get("train_s"):
+            continue
+        steps, runs, train_s = meta["trained_steps"], meta["num_runs"], meta["train_s"]
+        table.append([study, f"`{task}`", variant, meta.get("card", "?"), runs, f"{steps:,}", f"{train_s:.1f}",
+                      f"{meta.get('compile_s', float('nan')):.1f}", bu.fmt_rate(steps / train_s),
+                      bu.fmt_rate(steps * runs / train_s)])
+    body = ["## Wall clock of every run", "",
+            "Not in the paper (its runs took about 20 hours each in the authors' code, 13.8 env steps/s on an "
+            "H100). Each row is one compiled program: all its runs (seeds, and β for Table 4) train together, so "
+            "every run of a row took the row's train seconds, after one compile. From the JSON sidecar of each "
+            "study CSV; compile seconds are wall time while up to 8 other programs compiled at once.", "",
+            bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
+    return "\n".join(body)
+
+
 def stage_rows(field, stages=FIELD_STAGES):
     """{stage target: (env steps, rows)}: the recorded chunk nearest to each target."""
     recorded = sorted({r["env_steps"] for r in field})
@@ -598,7 +622,8 @@ def section_figure4(results, data, doc_dir):
 SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
-            ("results-figure4", section_figure4), ("results-alpha", section_alpha))
+            ("results-figure4", section_figure4), ("results-alpha", section_alpha),
+            ("results-wallclock", section_wallclock))
 
 
 def main(argv=None) -> int:

@@ -63,6 +63,8 @@ def test_table1_smoke_then_report(tmp_path):
     car_alpha = next(line for line in alpha.splitlines() if line.startswith("| `mountain_car`"))
     assert car_alpha.split("|")[2].strip().startswith(cells[5].split()[0])  # Table 1's SAC beside the α study
     assert car_alpha.split("|")[3].strip() == "not yet run"
+    wall = text[text.index("<!-- BEGIN results-wallclock -->"):text.index("<!-- END results-wallclock -->")]
+    assert "| table1 | `mountain_car` | relara |" in wall and "| table1 | `mountain_car` | sac |" in wall
 
     # Several studies in one call: the R(s, a) and "always" columns reuse Table 1's ReLara runs
     # (same config), Figure 4 trains and records the suggestion field at every chunk.
