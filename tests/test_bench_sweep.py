@@ -1,25 +1,14 @@
 """experiments/bench_sweep.py: the per-run comparison, and a tiny sweep on CPU that writes its
 JSON and the `sweep` section of a performance document."""
 
-import importlib.util
 import json
 import math
-import os
-import sys
 
-_EXP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments")
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("bench_sweep", os.path.join(_EXP, "bench_sweep.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, _EXP)
-    spec.loader.exec_module(module)
-    return module
+from _experiments import load
 
 
 def test_compare_finds_matches_differences_and_missing_rows():
-    bs = _load()
+    bs = load("bench_sweep")
     ref = [{"run": r, "chunk": c, "episode_return_mean": 10.0 * r + c} for r in range(2) for c in range(3)]
     assert bs.compare(ref, ref, 1e-3) == {"compared": 6, "missing": 0, "max_rel_diff": 0.0, "match": True}
     off = [dict(row) for row in ref]
@@ -34,7 +23,7 @@ def test_compare_finds_matches_differences_and_missing_rows():
 
 
 def test_tiny_sweep_writes_its_json_and_section(tmp_path):
-    bs = _load()
+    bs = load("bench_sweep")
     doc = tmp_path / "performance.md"
     doc.write_text("# Performance\n\nKept text.\n")
     tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "policy_agent.batch_size=16",

@@ -1,19 +1,8 @@
 """CPU smoke test of experiments/studies.py and experiments/report.py: a tiny Table 1 on mountain_car."""
 
 import csv
-import importlib.util
-import os
-import sys
 
-_EXP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments")
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(_EXP, f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault(name, module)
-    spec.loader.exec_module(module)
-    return module
+from _experiments import load as _load
 
 
 def test_table1_smoke_then_report(tmp_path):
