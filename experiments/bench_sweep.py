@@ -51,6 +51,11 @@ def overrides(args) -> list[str]:
             f"beta=[{args.betas}]", "progress=false", "tensorboard=false", *args.extra]
 
 
+def _no_episode(value) -> bool:
+    """A chunk's return is missing (None, or NaN) when none of its episodes ended."""
+    return value is None or value != value
+
+
 def compare(rows: list[dict], reference: list[dict], rtol: float) -> dict:
     """Largest relative difference of the per-(run, chunk) returns of two sweeps of one command."""
     ref = {(r["run"], r["chunk"]): r["episode_return_mean"] for r in reference}
@@ -61,8 +66,8 @@ def compare(rows: list[dict], reference: list[dict], rtol: float) -> dict:
             missing += 1
             continue
         a, b = r["episode_return_mean"], ref[key]
-        if a is None or b is None or (isinstance(a, float) and math.isnan(a)) or (isinstance(b, float) and math.isnan(b)):
-            if (a is None or a != a) != (b is None or b != b):
+        if _no_episode(a) or _no_episode(b):
+            if _no_episode(a) != _no_episode(b):
                 worst = math.inf  # one side saw an episode end, the other did not
             continue
         compared += 1

@@ -157,8 +157,8 @@ def main(argv=None) -> int:
 
     counts = [int(x) for x in args.runs.split(",") if x.strip()]
     configs = []
-    for count in counts:  # every override is checked before anything compiles
-        base = compose([f"env={args.env}"] + args.extra)
+    base = compose([f"env={args.env}"] + args.extra)  # every override is checked before anything compiles
+    for count in counts:
         configs.append(compose([f"env={args.env}", "seed=[" + ",".join(str(s) for s in range(count)) + "]",
                                 f"chunk_steps={base.num_envs * args.iterations}",
                                 f"total_steps={base.num_envs * args.iterations * 3}", "progress=false",

@@ -269,22 +269,21 @@ def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    chosen: dict[str, list[tuple[str, list[str]]]] = {}
-    for study in args.study:
-        variants = STUDIES[study]
-        if args.variants:
-            unknown = sorted(set(args.variants) - {v for s in args.study for v, _ in STUDIES[s]})
-            if unknown:
-                valid = sorted({v for s in args.study for v, _ in STUDIES[s]})
-                raise SystemExit(f"unknown variant(s) {unknown} for {' '.join(args.study)}; valid: {valid}")
-            variants = [(v, o) for v, o in variants if v in args.variants]
-        chosen[study] = variants
+    if args.variants:
+        valid = sorted({v for study in args.study for v, _ in STUDIES[study]})
+        unknown = sorted(set(args.variants) - set(valid))
+        if unknown:
+            raise SystemExit(f"unknown variant(s) {unknown} for {' '.join(args.study)}; valid: {valid}")
+    chosen = {study: [(v, o) for v, o in STUDIES[study] if not args.variants or v in args.variants]
+              for study in args.study}
     tasks = args.tasks or list(TASKS)
-    for study in args.study:  # a task-bound study (figure4) keeps only its tasks
-        if not any(t in STUDY_TASKS.get(study, TASKS) for t in tasks):
-            raise SystemExit(f"{study} runs only on {', '.join(STUDY_TASKS[study])}; got --tasks {' '.join(tasks)}")
-    def runs_on(study, task):
+
+    def runs_on(study, task):  # a task-bound study (figure4) keeps only its tasks
         return task in STUDY_TASKS.get(study, TASKS)
+
+    for study in args.study:
+        if not any(runs_on(study, t) for t in tasks):
+            raise SystemExit(f"{study} runs only on {', '.join(STUDY_TASKS[study])}; got --tasks {' '.join(tasks)}")
 
     if args.dry_run:
         for task in tasks:

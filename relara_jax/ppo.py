@@ -40,7 +40,7 @@ from flax import struct
 
 from relara_jax import buffer, envs
 from relara_jax.config import TrainConfig
-from relara_jax.relara import _cond_or_zeros, episode_stats, episode_summary, matmul_precision, params_finite
+from relara_jax.relara import _cond_or_zeros, episode_stats, episode_summary, params_finite, scan_chunk
 
 OBS_CLIP = 10.0  # CleanRL's TransformObservation / TransformReward clips
 REWARD_CLIP = 10.0
@@ -551,17 +551,8 @@ def make_chunk(config: TrainConfig, run_iteration: Callable, finite_flags: Calla
         counters = state.counters.replace(iteration=state.counters.iteration + 1)
         return TrainState(runs=runs, counters=counters), (stats, metrics)
 
-    traces = {"chunk": 0}
-
-    def chunk(state: TrainState):
-        traces["chunk"] += 1
-        with matmul_precision(c):
-            state, (stats, metrics) = jax.lax.scan(iteration, state, None, length=iterations_per_chunk(c))
-        summary = summarise(stats, metrics, c.num_envs)
-        summary.update(finite_flags(state.runs))
-        return state, summary
-
-    return chunk, traces
+    return scan_chunk(c, iteration, iterations_per_chunk(c),
+                      lambda outputs, state: {**summarise(*outputs, c.num_envs), **finite_flags(state.runs)})
 
 
 def task_and_env(config: TrainConfig, task=None, episode_length: int | None = None):

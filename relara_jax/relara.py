@@ -144,6 +144,22 @@ def matmul_precision(config: TrainConfig):
     return jax.default_matmul_precision(config.matmul_precision)
 
 
+def scan_chunk(config: TrainConfig, iteration, length: int, summarise):
+    """One training chunk of any algorithm: `length` iterations of `iteration(state, _) ->
+    (state, outputs)` in one `lax.scan` under the config's matmul precision, then
+    `summarise(outputs, state) -> {name: [R]}`. Returns (chunk, traces): `traces["chunk"]`
+    counts how often the chunk was traced (the retrace guard)."""
+    traces = {"chunk": 0}
+
+    def chunk(state):
+        traces["chunk"] += 1
+        with matmul_precision(config):
+            state, outputs = jax.lax.scan(iteration, state, None, length=length)
+        return state, summarise(outputs, state)
+
+    return chunk, traces
+
+
 def _masked_mean(values, mask, axis=0):
     mask = mask.astype(jnp.float32)
     return jnp.sum(values * mask, axis=axis) / jnp.maximum(jnp.sum(mask, axis=axis), 1.0)
@@ -494,15 +510,8 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             out["reward_agent/params_finite"] = params_finite((runs.reward_agent.actor_params, runs.reward_agent.critic_params))
         return out
 
-    traces = {"chunk": 0}
-
-    def chunk(state: TrainState):
-        traces["chunk"] += 1
-        with matmul_precision(c):
-            state, (stats, metrics) = jax.lax.scan(iteration, state, None, length=c.iterations_per_chunk)
-        summary = summarise(stats, metrics)
-        summary.update(finite_flags(state.runs))
-        return state, summary
+    chunk, traces = scan_chunk(c, iteration, c.iterations_per_chunk,
+                               lambda outputs, state: {**summarise(*outputs), **finite_flags(state.runs)})
 
     return Trainer(
         config=c,

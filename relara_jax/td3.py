@@ -61,8 +61,8 @@ from relara_jax.relara import (
     _masked_mean,
     episode_stats,
     episode_summary,
-    matmul_precision,
     params_finite,
+    scan_chunk,
 )
 
 
@@ -377,13 +377,8 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         )
         return out
 
-    traces = {"chunk": 0}
-
-    def chunk(state: TrainState):
-        traces["chunk"] += 1
-        with matmul_precision(c):
-            state, (stats, metrics) = jax.lax.scan(iteration, state, None, length=c.iterations_per_chunk)
-        return state, summarise(stats, metrics, state.runs)
+    chunk, traces = scan_chunk(c, iteration, c.iterations_per_chunk,
+                               lambda outputs, state: summarise(*outputs, state.runs))
 
     return Trainer(
         config=c,
