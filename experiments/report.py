@@ -455,9 +455,11 @@ def _comparison(results, data, study, title, variants, note):
             last = max(rows, key=lambda r: r["env_steps"])
             rates = _finite([r["steps_per_s"] for r in rows])
             rate = sorted(rates)[len(rates) // 2] if rates else float("nan")
-            runs = len(by_run(rows))
+            # the program's aggregate (a merged program trains other variants' runs alongside)
+            aggregates = _finite([r.get("aggregate_steps_per_s", float("nan")) for r in rows])
+            aggregate = sorted(aggregates)[len(aggregates) // 2] if aggregates else rate * len(by_run(rows))
             table.append([f"`{task}`", label, str(s[2]), fmt_task(task, s[0]), fmt_task(task, s[1]),
-                          bu.fmt_rate(rate), bu.fmt_rate(rate * runs), f"{last['compile_s']:.1f}"
+                          bu.fmt_rate(rate), bu.fmt_rate(aggregate), f"{last['compile_s']:.1f}"
                           if isinstance(last["compile_s"], float) and last["compile_s"] == last["compile_s"] else "–",
                           f"{last['wall_time']:.1f}"])
     if not table:
@@ -532,13 +534,18 @@ def section_wallclock(results, data, _doc_dir):
         if not meta.get("train_s"):
             continue
         steps, runs, train_s = meta["trained_steps"], meta["num_runs"], meta["train_s"]
+        if meta.get("program"):  # trained in a merged program: the seconds are the program's
+            runs = meta["program"]["num_runs"]
+            variant = f"{variant} (one program of {runs} runs with {len(meta['program']['items']) - 1} other variants)"
         table.append([study, f"`{task}`", variant, meta.get("card", "?"), runs, f"{steps:,}", f"{train_s:.1f}",
                       f"{meta.get('compile_s', float('nan')):.1f}", bu.fmt_rate(steps / train_s),
                       bu.fmt_rate(steps * runs / train_s)])
     body = ["## Wall clock of every run", "",
             "Not in the paper (its runs took about 20 hours each in the authors' code, 13.8 env steps/s on an "
             "H100). Each row is one compiled program: all its runs (seeds, and β for Table 4) train together, so "
-            "every run of a row took the row's train seconds, after one compile. From the JSON sidecar of each "
+            "every run of a row took the row's train seconds, after one compile. Variants that differ only in "
+            "per-run settings (β, shaping, truncation rule, shaping window, α's learning rate) share one program; "
+            "their rows give that program's runs and seconds. From the JSON sidecar of each "
             "study CSV; compile seconds are wall time while up to 8 other programs compiled at once.", "",
             bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
     return "\n".join(body)

@@ -1,4 +1,4 @@
-"""The paper-reproduction studies: one command per study, one compiled program per variant.
+"""The paper-reproduction studies: one command per study; variants share compiled programs.
 
     python experiments/studies.py table1  [--tasks ant_far mountain_car] [--seeds 5] [--total-steps 1e6] [--variants relara sac td3 ppo rnd]
     python experiments/studies.py table2  # reward_agent.input = sa vs s
@@ -14,6 +14,11 @@ Every variant is composed with `relara_jax.cli.compose` (the same overrides as
 `python -m relara_jax.train`), trained once with all its seeds vmapped, and its metric rows
 (one per chunk per run) go to `<out>/<study>/<task>__<variant>.csv`, with a sidecar
 `<task>__<variant>.json` (card, date, versions, overrides, compile and train seconds).
+Variants of one task whose configs differ only in per-run settings (β, shaping, truncation
+rule, shaping window, α's learning rate: `relara_jax.config.VARIANT_KEYS`) train as one
+program with `variants=[...]` (up to `--max-runs` runs; `--no-merge` turns this off): Table 3's
+halves, Table 4's βs and both quirks are one program per task. Each CSV still holds only its
+own runs, numbered as if trained alone; its sidecar names the program it shared.
 
 A variant whose CSV exists is skipped unless `--force`, so a study can be continued in a later
 session; rows are written to `<name>.csv.partial` while a variant trains and renamed at the end,
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import functools
 import json
 import math
@@ -107,6 +113,10 @@ def parse_args(argv=None):
     p.add_argument("--force", action="store_true", help="re-run variants whose CSV exists")
     p.add_argument("--budget-min", type=float, default=None, help="start no variant after this many minutes")
     p.add_argument("--dry-run", action="store_true", help="print the overrides of each variant and stop")
+    p.add_argument("--max-runs", type=int, default=64,
+                   help="most runs in one merged program (variants differing only in beta, shaping, truncation rule, "
+                        "shaping window or alpha_lr share one)")
+    p.add_argument("--no-merge", dest="merge", action="store_false", help="one program per variant")
     p.add_argument("--compile-workers", type=int, default=3,
                    help="variants compiled ahead in threads while one trains (0: compile each when it starts)")
     return p.parse_args(argv)
@@ -171,45 +181,117 @@ def make_field_probe(trainer):
     return probe
 
 
-def run_variant(args, study: str, task: str, variant: str, overrides: list[str], card: str,
-                prepared=None) -> dict[str, Any] | None:
-    """Trains one variant; `prepared` is (config, *`_bench_util.compile_trainer(config)`), compiled ahead."""
+@dataclasses.dataclass
+class Item:
+    """One study variant on one task; `indices` are its variants in the program it trains in."""
+
+    study: str
+    task: str
+    variant: str
+    overrides: list[str]
+    config: Any
+    indices: list[int] = dataclasses.field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return f"{self.study}/{self.task}/{self.variant}"
+
+
+def plan_programs(items: list[Item], max_runs: int) -> list[tuple[Any, list[Item]]]:
+    """Packs the items into compiled programs: items whose configs differ only in the
+    settings of `VARIANT_KEYS` (β, shaping, truncation rule, shaping window, α learning rate)
+    share one program with `variants`, up to `max_runs` runs; figure4 trains alone (its probe
+    reads every run). A program of one item trains the item's own config, unchanged."""
+    groups: dict[Any, list[tuple[Item, tuple]]] = {}
+    programs: list[tuple[Any, list[Item]]] = []
+    for item in items:
+        if item.study == "figure4":
+            programs.append((item.config, [item]))
+            continue
+        program, variants = item.config.split_variants()
+        groups.setdefault(program, []).append((item, variants))
+
+    for program, members in groups.items():
+        seeds = len(program.seeds)
+        packs: list[list[tuple[Item, tuple]]] = [[]]
+        for member in members:
+            unique = {v for _, vs in packs[-1] for v in vs} | set(member[1])
+            if packs[-1] and seeds * len(unique) > max_runs:
+                packs.append([])
+            packs[-1].append(member)
+        for pack in packs:
+            if len(pack) == 1:
+                item, variants = pack[0]
+                item.indices = list(range(len(variants)))
+                programs.append((item.config, [item]))
+                continue
+            unique: list[tuple] = []
+            for _, variants in pack:
+                unique += [v for v in variants if v not in unique]
+            merged = program.replace(variants=tuple(unique))
+            for item, variants in pack:
+                item.indices = [unique.index(v) for v in variants]
+                for index, beta in zip(item.indices, item.config.betas, strict=True):
+                    if merged.variant_config(index) != dataclasses.replace(item.config, betas=(beta,)):
+                        raise AssertionError(f"{item.name}: variant {index} of the merged program is not its config")
+            programs.append((merged, [item for item, _ in pack]))
+    order = {id(item): i for i, item in enumerate(items)}
+    return sorted(programs, key=lambda p: min(order[id(i)] for i in p[1]))
+
+
+def item_rows(config, item: Item, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The item's rows of a (possibly merged) program, renumbered as if it had trained alone:
+    run = seed position x the item's variant count + its variant position."""
+    if not config.variants:
+        return rows
+    position = {index: k for k, index in enumerate(item.indices)}
+    out = []
+    for row in rows:
+        k = position.get(config.run_variant(row["run"]))
+        if k is None:
+            continue
+        seed_pos = row["run"] // len(config.variants)
+        out.append({**row, "run": seed_pos * len(item.indices) + k})
+    return out
+
+
+def run_program(args, config, items: list[Item], card: str, prepared=None) -> list[dict[str, Any]]:
+    """Trains one program (`prepared`: `_bench_util.compile_trainer(config)`'s result, compiled
+    ahead) and writes each item's CSV and sidecar."""
     import numpy as np
 
     from relara_jax import runner
     from relara_jax.algos import make_train
-    from relara_jax.cli import compose
 
-    path = csv_path(args, study, task, variant)
-    stem = path[: -len(".csv")]
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    if os.path.exists(path) and not args.force:
-        print(f"[{study}] {task} {variant}: skipped ({path} exists; --force re-runs it)", flush=True)
-        return None
-    if prepared is not None:
-        config, trainer, compiled, compile_s = prepared
-    else:
-        config, trainer, compiled, compile_s = compose(overrides), None, None, None
+    paths = [csv_path(args, it.study, it.task, it.variant) for it in items]
+    for path in paths:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    trainer, compiled, compile_s = prepared if prepared is not None else (None, None, None)
     probe, field_rows = None, []
-    if study == "figure4":
+    if items[0].study == "figure4":
         trainer = trainer or make_train(config)
         probe = make_field_probe(trainer)
     date = bu.utc_now()
-    partial = path + ".partial"
-    handle = open(partial, "w", newline="")
-    writer = csv.DictWriter(handle, fieldnames=COLUMNS, extrasaction="ignore")
-    writer.writeheader()
+    handles = [open(path + ".partial", "w", newline="") for path in paths]
+    writers = [csv.DictWriter(h, fieldnames=COLUMNS, extrasaction="ignore") for h in handles]
+    for writer in writers:
+        writer.writeheader()
+
+    def stamp(row, item, compile_seconds):
+        return {**{k: _clean(v) for k, v in row.items()}, "variant": item.variant, "task": item.task,
+                "compile_s": compile_seconds, "preset": item.config.preset, "card": card, "date": date}
 
     def on_chunk(_index, state, rows):
-        for row in rows:
-            writer.writerow({**{k: _clean(v) for k, v in row.items()}, "variant": variant, "task": task,
-                             "compile_s": "", "preset": config.preset, "card": card, "date": date})
-        handle.flush()
+        for item, writer, handle in zip(items, writers, handles, strict=True):
+            for row in item_rows(config, item, rows):
+                writer.writerow(stamp(row, item, ""))
+            handle.flush()
         if probe is not None:
             field = {k: np.asarray(v) for k, v in probe(state).items()}
+            item = items[0]
             for row in rows:
                 for p, position in enumerate(FIELD_POSITIONS):
-                    field_rows.append({"variant": variant, "task": task, "run": row["run"], "seed": row["seed"],
+                    field_rows.append({"variant": item.variant, "task": item.task, "run": row["run"], "seed": row["seed"],
                                        "beta": row["beta"], "chunk": row["chunk"], "env_steps": row["env_steps"],
                                        "position": position,
                                        **{k: round(float(field[k][row["run"], p]), 5) for k in ("mode", "mean", "q10", "q90")}})
@@ -219,41 +301,51 @@ def run_variant(args, study: str, task: str, variant: str, overrides: list[str],
         result = runner.train(config, write=False, on_chunk=on_chunk, trainer=trainer, compiled=compiled,
                               compile_seconds=compile_s)
     finally:
-        handle.close()
+        for handle in handles:
+            handle.close()
     total_s = time.perf_counter() - t0
-    # Final file: the same rows with the compile time filled in.
-    with open(partial, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for row in result.rows:
-            w.writerow({**{k: _clean(v) for k, v in row.items()}, "variant": variant, "task": task,
-                        "compile_s": round(result.compile_seconds, 2), "preset": config.preset, "card": card,
-                        "date": date})
-    meta = {
-        "study": study, "task": task, "variant": variant, "overrides": overrides, "card": card, "date": date,
-        "versions": bu.versions(), "compile_s": result.compile_seconds, "train_s": result.train_seconds,
-        "total_s": total_s, "num_runs": config.num_runs, "trained_steps": config.trained_steps,
-        "command": "python experiments/studies.py " + " ".join(sys.argv[1:]) if sys.argv[1:] else None,
-        "config": config.to_dict(),
-    }
-    with open(stem + ".json", "w") as f:
-        json.dump(meta, f, indent=2, sort_keys=True, default=str)
-    if field_rows:
-        with open(stem + ".field.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=FIELD_COLUMNS)
+    program = None
+    if config.variants:
+        program = {"num_runs": config.num_runs, "variants": [config.variant_label(i) for i in range(len(config.variants))],
+                   "items": [it.name for it in items]}
+    metas = []
+    for item, path in zip(items, paths, strict=True):
+        rows = item_rows(config, item, result.rows)
+        with open(path + ".partial", "w", newline="") as f:  # final file: the compile time filled in
+            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
             w.writeheader()
-            w.writerows(field_rows)
-    os.replace(partial, path)
+            w.writerows(stamp(row, item, round(result.compile_seconds, 2)) for row in rows)
+        meta = {
+            "study": item.study, "task": item.task, "variant": item.variant, "overrides": item.overrides, "card": card,
+            "date": date, "versions": bu.versions(), "compile_s": result.compile_seconds,
+            "train_s": result.train_seconds, "total_s": total_s, "num_runs": item.config.num_runs,
+            "trained_steps": config.trained_steps,
+            "command": "python experiments/studies.py " + " ".join(sys.argv[1:]) if sys.argv[1:] else None,
+            "config": item.config.to_dict(),
+            # a merged program: its runs, variants and items (the train seconds are the program's)
+            **({"program": program} if program else {}),
+        }
+        stem = path[: -len(".csv")]
+        with open(stem + ".json", "w") as f:
+            json.dump(meta, f, indent=2, sort_keys=True, default=str)
+        if field_rows:
+            with open(stem + ".field.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=FIELD_COLUMNS)
+                w.writeheader()
+                w.writerows(field_rows)
+        os.replace(path + ".partial", path)
+        metas.append(meta)
 
-    last = [r for r in result.rows if r["chunk"] == result.chunks_done - 1]
-    finals = [r["episode_return_mean"] for r in last if r["episode_return_mean"] == r["episode_return_mean"]]
-    final = sum(finals) / len(finals) if finals else float("nan")
-    rate = last[0]["steps_per_s"] if last else float("nan")
-    print(f"[{study}] {task} {variant}: {config.num_runs} runs x {config.trained_steps} steps, "
-          f"{bu.fmt_rate(rate)} steps/s per run ({bu.fmt_rate(rate * config.num_runs)} aggregate), "
-          f"compile {result.compile_seconds:.1f} s, train {result.train_seconds:.1f} s, "
-          f"final return {final:.3g} -> {path}", flush=True)
-    return meta
+        last = [r for r in rows if r["chunk"] == result.chunks_done - 1]
+        finals = [r["episode_return_mean"] for r in last if r["episode_return_mean"] == r["episode_return_mean"]]
+        final = sum(finals) / len(finals) if finals else float("nan")
+        rate = last[0]["steps_per_s"] if last else float("nan")
+        shared = f" (in one program of {config.num_runs} runs)" if program else ""
+        print(f"[{item.study}] {item.task} {item.variant}: {item.config.num_runs} runs x {config.trained_steps} steps"
+              f"{shared}, {bu.fmt_rate(rate)} steps/s per run ({bu.fmt_rate(rate * config.num_runs)} aggregate), "
+              f"compile {result.compile_seconds:.1f} s, train {result.train_seconds:.1f} s, "
+              f"final return {final:.3g} -> {path}", flush=True)
+    return metas
 
 
 def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
@@ -285,17 +377,23 @@ def main(argv=None) -> int:
         if not any(runs_on(study, t) for t in tasks):
             raise SystemExit(f"{study} runs only on {', '.join(STUDY_TASKS[study])}; got --tasks {' '.join(tasks)}")
 
-    if args.dry_run:
+    from relara_jax.cli import compose
+
+    if args.dry_run:  # the overrides of every variant, then the programs they pack into
+        items = []
         for task in tasks:
             for study, variants in chosen.items():
                 for variant, extra in variants if runs_on(study, task) else ():
-                    print(f"{study} {task} {variant}: {' '.join(overrides_for(args, task, extra))}")
+                    overrides = overrides_for(args, task, extra)
+                    print(f"{study} {task} {variant}: {' '.join(overrides)}")
+                    items.append(Item(study, task, variant, overrides, compose(overrides)))
+        for config, group in plan_programs(items, args.max_runs) if args.merge else [(i.config, [i]) for i in items]:
+            print(f"program of {config.num_runs} runs: {', '.join(it.name for it in group)}")
         return 0
-    from relara_jax.cli import compose
 
     card = bu.card_name()
     start = time.perf_counter()
-    todo = []
+    todo: list[Item] = []
     for task in tasks:
         for study, variants in chosen.items():
             for variant, extra in variants if runs_on(study, task) else ():
@@ -309,26 +407,30 @@ def main(argv=None) -> int:
                 if reused:
                     print(f"[{study}] {task} {variant}: same config as {reused}; reused, not trained", flush=True)
                     continue
-                todo.append((study, task, variant, overrides, config))
-    # Compile ahead: while one variant trains, the next `--compile-workers` ones compile.
+                todo.append(Item(study, task, variant, overrides, config))
+    programs = plan_programs(todo, args.max_runs) if args.merge else [(it.config, [it]) for it in todo]
+    for config, items in programs:
+        if len(items) > 1:
+            print(f"one program of {config.num_runs} runs for {', '.join(it.name for it in items)}", flush=True)
+    # Compile ahead: while one program trains, the next `--compile-workers` ones compile.
     ahead = None
     if args.compile_workers > 0:
-        jobs = [functools.partial(bu.compile_trainer, item[-1], check_memory=True) for item in todo]
+        jobs = [functools.partial(bu.compile_trainer, config, check_memory=True) for config, _ in programs]
         ahead = bu.CompileAhead(jobs, args.compile_workers)
     failed = []
     try:
-        for index, (study, task, variant, overrides, config) in enumerate(todo):
+        for index, (config, items) in enumerate(programs):
+            names = ", ".join(it.name for it in items)
             if args.budget_min is not None and (time.perf_counter() - start) / 60 > args.budget_min:
-                print(f"[{study}] budget of {args.budget_min} min reached; the rest is left for the next call",
+                print(f"budget of {args.budget_min} min reached before {names}; the rest is left for the next call",
                       flush=True)
                 break
             try:
-                prepared = (config, *ahead.get(index)[0]) if ahead is not None else None
-                run_variant(args, study, task, variant, overrides, card, prepared=prepared)
-            except Exception as error:  # noqa: BLE001 - one variant's failure must not lose the others
-                print(f"[{study}] {task} {variant}: FAILED: {type(error).__name__}: {str(error).splitlines()[0]}",
-                      flush=True)
-                failed.append(f"{study}/{task}/{variant}")
+                prepared = ahead.get(index)[0] if ahead is not None else None
+                run_program(args, config, items, card, prepared=prepared)
+            except Exception as error:  # noqa: BLE001 - one program's failure must not lose the others
+                print(f"{names}: FAILED: {type(error).__name__}: {str(error).splitlines()[0]}", flush=True)
+                failed += [it.name for it in items]
     finally:
         if ahead is not None:
             ahead.close(wait=False)

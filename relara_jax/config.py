@@ -123,6 +123,10 @@ class RNDConfig:
 
 
 ALGOS = ("relara", "sac", "td3", "ppo", "rnd")
+# Settings that a ReLara/SAC program can vary from run to run (array leaves of each run's
+# hyperparameters, so several variants share one compiled program): `variants=[{...}, ...]`.
+VARIANT_KEYS = ("beta", "shaping", "bootstrap_truncation", "reward_agent.active", "policy_agent.alpha_lr",
+                "reward_agent.alpha_lr")
 # The swept field of each baseline's group (a tuple field: one value or a list of them).
 SWEPT_FIELDS = {"td3": "exploration_noise", "ppo": "learning_rate", "rnd": "int_coef"}
 # The hyperparameter that `algo` sweeps with vmap (one run per seed × value), as the CLI names it.
@@ -146,6 +150,10 @@ class TrainConfig:
     # Precision of float32 matrix products inside the compiled chunk (jax.default_matmul_precision):
     # "default" lets XLA choose; "tensorfloat32" / "bfloat16" trade accuracy for speed on GPUs.
     matmul_precision: str = "default"
+    # Runs that differ in the settings of VARIANT_KEYS, all in one program: each variant is a
+    # tuple of (dotted key, value) over the rest of the config, and runs = seeds x variants.
+    # Empty: the variants are the betas (one run per seed x β).
+    variants: tuple[tuple[tuple[str, Any], ...], ...] = ()
     policy_agent: PolicyAgentConfig = PolicyAgentConfig()
     reward_agent: RewardAgentConfig = RewardAgentConfig()
     td3: TD3Config = TD3Config()
@@ -168,6 +176,8 @@ class TrainConfig:
     @property
     def sweep_values(self) -> tuple[float, ...]:
         if self.algo in ("relara", "sac"):
+            if self.variants:
+                return tuple(float(dict(v).get("beta", self.betas[0])) for v in self.variants)
             return self.betas
         return getattr(getattr(self, self.algo), SWEPT_FIELDS[self.algo])
 
@@ -192,6 +202,36 @@ class TrainConfig:
     def grid(self) -> list[tuple[int, float]]:
         """The (seed, swept value) of every run, seeds outermost; the value is β for ReLara."""
         return [(seed, value) for seed in self.seeds for value in self.sweep_values]
+
+    def variant_config(self, index: int) -> TrainConfig:
+        """The config that variant `index` runs alone: its settings applied, `variants` cleared."""
+        return _apply_variant(self, self.variants[index]) if self.variants else self
+
+    def variant_label(self, index: int) -> str:
+        """`key=value,...` of variant `index` ("base" for an empty one); "" without variants."""
+        if not self.variants:
+            return ""
+        return ",".join(f"{k}={_show(v)}" for k, v in self.variants[index]) or "base"
+
+    def split_variants(self) -> tuple[TrainConfig, tuple[tuple[tuple[str, Any], ...], ...]]:
+        """This config as (program, variants): the program has every VARIANT_KEYS setting at
+        its default, and each variant holds the settings of one group of runs that differ from
+        it (one per β without `variants`). Configs with equal programs train as one, with
+        `program.replace(variants=...)` (experiments/studies.py merges its variants so)."""
+        defaults = TrainConfig()
+        keys = [k for k in VARIANT_KEYS if self.reward_agent.enabled or not k.startswith("reward_agent.")]
+        groups = ([self.variant_config(i) for i in range(len(self.variants))] if self.variants
+                  else [dataclasses.replace(self, betas=(b,)) for b in self.betas])
+
+        def differing(config):
+            return tuple(sorted((k, _get(config, k)) for k in keys if _get(config, k) != _get(defaults, k)))
+
+        program = _apply_variant(self, tuple((k, _get(defaults, k)) for k in keys))
+        return program, tuple(differing(c) for c in groups)
+
+    def run_variant(self, run: int) -> int:
+        """The variant index of run `run` (seeds outermost, as in `grid`)."""
+        return run % len(self.sweep_values)
 
     @property
     def row_key(self) -> str:
@@ -222,6 +262,10 @@ class TrainConfig:
         if isinstance(raw.get("env_overrides"), Mapping):
             raw["env_overrides"] = tuple(sorted(raw["env_overrides"].items()))
         raw["env_overrides"] = tuple((str(k), _freeze(v)) for k, v in raw.get("env_overrides", ()))
+        if raw.get("variants"):
+            raw["variants"] = tuple(_variant_items(v) for v in raw["variants"])
+        else:
+            raw["variants"] = ()
         for key in ("seeds", "betas"):
             if key in raw:
                 raw[key] = tuple(raw[key]) if isinstance(raw[key], (list, tuple)) else (raw[key],)
@@ -245,6 +289,7 @@ class TrainConfig:
         out = dataclasses.asdict(self)
         out["env_overrides"] = {k: v for k, v in self.env_overrides}
         out["seeds"], out["betas"] = list(self.seeds), list(self.betas)
+        out["variants"] = [dict(v) for v in self.variants]
         return out
 
     def replace(self, **changes) -> TrainConfig:
@@ -331,6 +376,30 @@ class TrainConfig:
         if self.reward_agent.reward_scale <= 0:
             raise ConfigError(f"reward_agent.reward_scale must be positive, got {self.reward_agent.reward_scale!r}")
         self._validate_baselines()
+        self._validate_variants()
+
+    def _validate_variants(self) -> None:
+        if not self.variants:
+            return
+        if self.algo not in ("relara", "sac"):
+            raise ConfigError(f"variants are ReLara/SAC settings; algo={self.algo} sweeps {self.sweep_name}=[...] instead")
+        if len(self.betas) > 1:
+            raise ConfigError("give beta inside each variant (variants=[{beta:0.1},...]) instead of a beta list")
+        if len(set(self.variants)) != len(self.variants):
+            raise ConfigError(f"variants has repeated entries {[dict(v) for v in self.variants]}; each must differ")
+        for index, items in enumerate(self.variants):
+            for key, _ in items:
+                if key.startswith("reward_agent.") and not self.reward_agent.enabled:
+                    raise ConfigError(f"variant {index} sets {key!r}, but reward_agent=off trains no reward agent")
+                if key not in VARIANT_KEYS:
+                    raise ConfigError(
+                        f"variant {index} sets {key!r}, which cannot vary within one program; valid keys: "
+                        f"{', '.join(VARIANT_KEYS)}"
+                    )
+            try:
+                self.variant_config(index).validate()
+            except ConfigError as error:
+                raise ConfigError(f"variant {index} ({self.variant_label(index)}): {error}") from None
 
     def _check_buffer(self, prefix: str, buffer_size: int, batch_size: int) -> None:
         """A replay buffer holds whole inserts of `num_envs` rows, and a batch must fit in it."""
@@ -393,6 +462,54 @@ class TrainConfig:
                     f"chunk_steps ({self.chunk_steps}) must be a multiple of the rollout of num_envs x ppo.num_steps "
                     f"({rollout}) for algo={self.algo}; e.g. chunk_steps={-(-self.chunk_steps // rollout) * rollout}"
                 )
+
+
+def _variant_items(raw: Any) -> tuple[tuple[str, Any], ...]:
+    """One variant as sorted (dotted key, value) pairs; nested mappings are flattened."""
+    if isinstance(raw, tuple) and all(isinstance(i, tuple) and len(i) == 2 for i in raw):
+        raw = dict(raw)
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"each entry of variants must be a mapping of settings, e.g. {{shaping: batch_mean}}; got {raw!r}")
+    flat: dict[str, Any] = {}
+    for key, value in raw.items():
+        if isinstance(value, Mapping):
+            for sub, inner in _variant_items(value):
+                flat[f"{key}.{sub}"] = inner
+        else:
+            flat[str(key)] = _freeze(value)
+    return tuple(sorted(flat.items()))
+
+
+def _apply_variant(config: TrainConfig, items: tuple[tuple[str, Any], ...]) -> TrainConfig:
+    changes: dict[str, Any] = {"variants": ()}
+    agents: dict[str, dict[str, Any]] = {}
+    for key, value in items:
+        if key == "beta":
+            changes["betas"] = (value,)
+        elif "." in key:
+            group, field = key.split(".", 1)
+            agents.setdefault(group, {})[field] = value
+        else:
+            changes[key] = value
+    for group, fields in agents.items():
+        changes[group] = dataclasses.replace(getattr(config, group), **fields)
+    return dataclasses.replace(config, **changes)
+
+
+def _get(config: TrainConfig, key: str) -> Any:
+    """A VARIANT_KEYS setting of a config (β: its first value)."""
+    if key == "beta":
+        return config.betas[0]
+    node = config
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _freeze(value):

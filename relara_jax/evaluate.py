@@ -256,6 +256,7 @@ def summary_rows(config, runs, stats) -> list[dict[str, Any]]:
             "run": int(run),
             "seed": int(seed),
             config.row_key: float(value),  # "beta" for ReLara
+            **({"variant": config.variant_label(config.run_variant(run))} if config.variants else {}),
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
             "success_rate": float(np.mean(stats["success"][i])),
@@ -271,7 +272,7 @@ def format_table(rows, key: str = "beta") -> str:
     lines = [f"{'run':>4} {'seed':>5} {key:>{width}}  {'return (mean ± std)':>22}  {'success':>7}  {'length':>7}"]
     for r in rows:
         lines.append(f"{r['run']:>4} {r['seed']:>5} {r[key]:>{width}.3g}  {r['return_mean']:>11.3f} ± {r['return_std']:<8.3f}"
-                     f"  {r['success_rate']:>7.2f}  {r['length_mean']:>7.1f}")
+                     f"  {r['success_rate']:>7.2f}  {r['length_mean']:>7.1f}" + (f"  {r['variant']}" if "variant" in r else ""))
     return "\n".join(lines)
 
 
@@ -389,7 +390,8 @@ def plot_reward_map(path, s: EvalSetup, axes, values, maps, runs, steps, title):
     import numpy as np
 
     config = s.config
-    labels = [f"run {r} (seed {config.grid[r][0]}, β {config.grid[r][1]:g})" for r in runs]
+    labels = [f"run {r} (seed {config.grid[r][0]}, β {config.grid[r][1]:g}"
+              + (f", {config.variant_label(config.run_variant(r))})" if config.variants else ")") for r in runs]
     if len(axes) == 1:
         many_steps = len(steps) > 1
         panels = len(runs) if many_steps else 1

@@ -1,13 +1,13 @@
 """The losses of both agents, each a function of params and a batch, testable alone.
 
-Built by `make_losses(policy_networks, reward_networks, config)`. Each loss returns
+Built by `make_losses(policy_networks, reward_networks, reward_input=...)`. Each loss returns
 `(scalar, metrics)`. Notation follows the paper: β weights the suggested reward r_S,
 γ discounts, α is the entropy temperature.
 
 Policy agent (PA) critic target (paper Eq. 5):
     y = r_E + β·r_S(s, a) + γ·(1 - d)·(min Q'(s', a') - α·log π(a'|s')),   a' ~ π_PA(·|s')
 with r_S sampled per sample from the *current* reward agent actor at update time.
-`shaping="batch_mean"` reproduces the authors' code (quirk 1): there r_E [B] + r_S [B, 1]
+`batch_mean=True` (config `shaping=batch_mean`) reproduces the authors' code (quirk 1): there r_E [B] + r_S [B, 1]
 broadcasts to [B, B], so the critic regresses onto the batch mean of r_S; the loss value
 equals that broadcast MSE exactly (it differs from the mean form by the constant β²·Var(r_S)).
 
@@ -26,10 +26,12 @@ import jax.numpy as jnp
 from relara_jax.networks import AgentNetworks
 
 
-def discount_mask(batch, bootstrap_truncation: bool):
+def discount_mask(batch, bootstrap_truncation):
     """1 - d: bootstrapping goes through a truncation and stops at a termination. With
-    `bootstrap_truncation=False` a time limit counts as terminal (the authors' code, quirk 2)."""
-    done = batch["terminated"] if bootstrap_truncation else jnp.maximum(batch["terminated"], batch["truncated"])
+    `bootstrap_truncation` false a time limit counts as terminal (the authors' code, quirk 2).
+    `bootstrap_truncation` may be a traced per-run value (1.0 / 0.0)."""
+    as_terminal = jnp.maximum(batch["terminated"], batch["truncated"])
+    done = jnp.where(jnp.asarray(bootstrap_truncation, bool), batch["terminated"], as_terminal)
     return 1.0 - done
 
 
@@ -48,7 +50,7 @@ class Losses:
     suggested_reward: Callable
 
 
-def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, shaping: str, reward_input: str) -> Losses:
+def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, reward_input: str) -> Losses:
     use_action = reward_input == "sa"
 
     def suggested_reward(reward_actor_params, obs, action, key):
@@ -67,8 +69,9 @@ def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, shaping:
         return jnp.sum(per_critic), q
 
     def policy_critic(critic_params, target_critic_params, actor_params, alpha, reward_actor_params, batch, key,
-                      beta, gamma, discount_mask):
-        """SAC critic loss of the PA, with the shaping term β·r_S (β = 0 gives plain SAC)."""
+                      beta, gamma, discount_mask, batch_mean=False):
+        """SAC critic loss of the PA, with the shaping term β·r_S (β = 0 gives plain SAC).
+        `batch_mean` (a bool, or a traced per-run 1.0 / 0.0) picks the authors' batch-mean shaping."""
         key_next, key_shaping = jax.random.split(key)
         soft_next = soft_target(policy, target_critic_params, actor_params, alpha, batch["next_obs"], key_next)
         target = batch["env_reward"] + gamma * discount_mask * soft_next
@@ -76,11 +79,9 @@ def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, shaping:
         shaping_variance = 0.0
         if reward_actor_params is not None:
             r_s = suggested_reward(reward_actor_params, batch["obs"], batch["action"], key_shaping)
-            if shaping == "per_sample":
-                target = target + beta * r_s
-            else:
-                target = target + beta * jnp.mean(r_s)
-                shaping_variance = beta**2 * jnp.var(r_s)
+            batch_mean = jnp.asarray(batch_mean, bool)
+            target = target + beta * jnp.where(batch_mean, jnp.mean(r_s), r_s)
+            shaping_variance = jnp.where(batch_mean, beta**2 * jnp.var(r_s), 0.0)
             metrics.update(suggested_reward_mean=jnp.mean(r_s), suggested_reward_std=jnp.std(r_s))
         target = jax.lax.stop_gradient(target)
         loss, q = twin_mse(policy, critic_params, batch["obs"], batch["action"], target)

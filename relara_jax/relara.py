@@ -45,10 +45,37 @@ class AgentState:
 
 @struct.dataclass
 class Hyper:
-    """Per-run hyperparameters as array leaves, so vmap can carry a sweep of them."""
+    """Per-run hyperparameters as array leaves, so vmap can carry a sweep of them: β, and the
+    settings that `config.variants` may vary (`run_hyper` fills them from each run's config)."""
 
     beta: jax.Array
     gamma: jax.Array
+    shaping_from: jax.Array  # int32: β weights r_S from this env step ...
+    shaping_until: jax.Array  # ... until before this one (Table 3's halves; "always": [0, 2^31 - 1))
+    batch_mean: jax.Array  # 1.0: the authors' batch-mean shaping (quirk 1); 0.0: per sample
+    bootstrap_truncation: jax.Array  # 1.0: bootstrap through time limits; 0.0: the authors' code (quirk 2)
+    policy_alpha_lr: jax.Array
+    reward_alpha_lr: jax.Array
+
+
+_ALWAYS_UNTIL = 2**31 - 1
+
+
+def run_hyper(config: TrainConfig) -> dict[str, np.ndarray]:
+    """Every run's `Hyper` fields ([R] arrays, `config.grid` order) from its variant's config."""
+    rows = []
+    for run in range(config.num_runs):
+        c = config.variant_config(config.run_variant(run))
+        active, half = c.reward_agent.active, c.total_steps // 2
+        window = {"always": (0, _ALWAYS_UNTIL), "first_half": (0, half), "second_half": (half, _ALWAYS_UNTIL)}[active]
+        rows.append(dict(
+            beta=c.betas[0] if config.variants else config.grid[run][1], gamma=c.gamma,
+            shaping_from=window[0], shaping_until=window[1], batch_mean=float(c.shaping == "batch_mean"),
+            bootstrap_truncation=float(c.bootstrap_truncation), policy_alpha_lr=c.policy_agent.alpha_lr,
+            reward_alpha_lr=c.reward_agent.alpha_lr,
+        ))
+    ints = ("shaping_from", "shaping_until")
+    return {k: np.asarray([r[k] for r in rows], np.int32 if k in ints else np.float32) for k in rows[0]}
 
 
 @struct.dataclass
@@ -172,7 +199,7 @@ class Trainer:
     policy_networks: AgentNetworks
     reward_networks: AgentNetworks | None
     losses: Losses
-    init: Any  # (keys [R, 2], betas [R]) -> TrainState
+    init: Any  # (keys [R, 2], `run_hyper(config)`) -> TrainState
     chunk: Any  # jitted TrainState -> (TrainState, metrics {name: [R]})
     policy_buffer_row: dict
     reward_buffer_row: dict | None
@@ -209,7 +236,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         if use_reward_agent
         else None
     )
-    losses = make_losses(policy, reward, shaping=c.shaping, reward_input=c.reward_agent.input)
+    losses = make_losses(policy, reward, reward_input=c.reward_agent.input)
     pa_cfg, ra_cfg = c.policy_agent, c.reward_agent
     pa_target_entropy = -float(action_size) if pa_cfg.target_entropy is None else float(pa_cfg.target_entropy)
     ra_target_entropy = -1.0 if ra_cfg.target_entropy is None else float(ra_cfg.target_entropy)
@@ -238,7 +265,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             alpha_opt_state=_adam.init(log_alpha),
         )
 
-    def init_run(key, beta) -> RunState:
+    def init_run(key, hyper) -> RunState:
         key_env, key_policy, key_reward, key_action, key_run = jax.random.split(key, 5)
         env_state = env.reset(key_env)
         # The first action: uniform during the burn-in; without one, `init` draws it from the
@@ -252,11 +279,11 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             env_state=env_state,
             action=action,
             key=key_run,
-            hyper=Hyper(beta=jnp.asarray(beta, jnp.float32), gamma=jnp.asarray(c.gamma, jnp.float32)),
+            hyper=Hyper(**hyper),
         )
 
-    def init(keys, betas) -> TrainState:
-        runs = jax.vmap(init_run)(keys, betas)
+    def init(keys, hyper) -> TrainState:
+        runs = jax.vmap(init_run)(keys, hyper)
         if pa_cfg.burn_in == 0:  # the first action needs the freshly initialised actor
             def first_action(run):
                 key, sub = jax.random.split(run.key)
@@ -337,7 +364,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         return jnp.exp(agent.log_alpha) if agent_cfg.entropy == "autotune" else jnp.zeros((), jnp.float32)
 
     def sac_update(agent: AgentState, agent_cfg: AgentConfig, target_entropy, critic_loss, actor_loss, batch,
-                   update_index, key):
+                   update_index, key, alpha_lr):
         """One SAC update of one agent: critic, then (every `policy_frequency`) the actor and α
         `policy_frequency` times, then (every `target_frequency`) the Polyak target update."""
         key_critic, key_actor = jax.random.split(key)
@@ -365,7 +392,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
                     (alpha_loss, _), grad = jax.value_and_grad(losses.alpha, has_aux=True)(
                         agent.log_alpha, fresh["log_prob"], target_entropy
                     )
-                    log_alpha, alpha_opt_state = _adam_step(agent.log_alpha, agent.alpha_opt_state, grad, agent_cfg.alpha_lr)
+                    log_alpha, alpha_opt_state = _adam_step(agent.log_alpha, agent.alpha_opt_state, grad, alpha_lr)
                     agent = agent.replace(log_alpha=log_alpha, alpha_opt_state=alpha_opt_state)
                 metrics.append((actor_metrics["actor_loss"], actor_metrics["entropy"], alpha_loss))
             actor_loss_v, entropy, alpha_loss_v = (jnp.mean(jnp.stack(x)) for x in zip(*metrics, strict=False))
@@ -382,36 +409,37 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         metrics = {**critic_metrics, **actor_metrics, "alpha": alpha_of(agent, agent_cfg), "critic_updated": jnp.ones(())}
         return agent, metrics
 
-    def shaping_weight(beta, env_steps):
-        active = ra_cfg.active
-        if active == "always":
-            return beta
-        half = c.total_steps // 2
-        on = env_steps < half if active == "first_half" else env_steps >= half
-        return beta * on.astype(jnp.float32)
+    def shaping_weight(hyper: Hyper, env_steps):
+        """β inside the run's shaping window (Table 3), else 0."""
+        on = (env_steps >= hyper.shaping_from) & (env_steps < hyper.shaping_until)
+        return hyper.beta * on.astype(jnp.float32)
 
     def update_policy_agent(run: RunState, batch, update_index, env_steps, key):
         reward_actor = run.reward_agent.actor_params if use_reward_agent else None
-        beta = shaping_weight(run.hyper.beta, env_steps)
-        mask = discount_mask(batch, c.bootstrap_truncation)
+        hyper = run.hyper
+        beta = shaping_weight(hyper, env_steps)
+        mask = discount_mask(batch, hyper.bootstrap_truncation)
 
         def critic_loss(critic_params, target_params, actor_params, alpha, key):
             return losses.policy_critic(
-                critic_params, target_params, actor_params, alpha, reward_actor, batch, key, beta, run.hyper.gamma, mask
+                critic_params, target_params, actor_params, alpha, reward_actor, batch, key, beta, hyper.gamma, mask,
+                hyper.batch_mean,
             )
 
         return sac_update(
-            run.policy_agent, pa_cfg, pa_target_entropy, critic_loss, losses.policy_actor, batch, update_index, key
+            run.policy_agent, pa_cfg, pa_target_entropy, critic_loss, losses.policy_actor, batch, update_index, key,
+            hyper.policy_alpha_lr,
         )
 
     def update_reward_agent(run: RunState, batch, update_index, key):
-        mask = discount_mask(batch, c.bootstrap_truncation)
+        mask = discount_mask(batch, run.hyper.bootstrap_truncation)
 
         def critic_loss(critic_params, target_params, actor_params, alpha, key):
             return losses.reward_critic(critic_params, target_params, actor_params, alpha, batch, key, run.hyper.gamma, mask)
 
         return sac_update(
-            run.reward_agent, ra_cfg, ra_target_entropy, critic_loss, losses.reward_actor, batch, update_index, key
+            run.reward_agent, ra_cfg, ra_target_entropy, critic_loss, losses.reward_actor, batch, update_index, key,
+            run.hyper.reward_alpha_lr,
         )
 
     def grad_step(run: RunState, batches, key, counters: Counters, env_steps, policy_learning, reward_learning):
@@ -527,11 +555,13 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     )
 
 
-def run_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
-    """One PRNG key and one β per run of the grid, in `config.grid` order."""
+def run_keys(config: TrainConfig) -> tuple[jax.Array, Any]:
+    """One PRNG key per run of the grid, in `config.grid` order, and the runs' swept values:
+    `run_hyper(config)` for ReLara and SAC, the [R] swept hyperparameter for the baselines."""
     keys = jnp.stack([jax.random.PRNGKey(seed) for seed, _ in config.grid])
-    betas = jnp.asarray([beta for _, beta in config.grid], jnp.float32)
-    return keys, betas
+    if config.algo in ("relara", "sac"):
+        return keys, {k: jnp.asarray(v) for k, v in run_hyper(config).items()}
+    return keys, jnp.asarray([value for _, value in config.grid], jnp.float32)
 
 
 def select_run(tree, index: int):

@@ -56,7 +56,10 @@ def main(argv: list[str]) -> int:
     what = f"resuming {plan.run_dir} from env step {plan.step}" if plan is not None else "relara-jax"
     print(
         f"{what}: algo={config.algo} env={config.env} preset={config.preset} runs={config.num_runs} "
-        f"(seeds {list(config.seeds)} x {config.sweep_name} {list(config.sweep_values)}) num_envs={config.num_envs} "
+        f"(seeds {list(config.seeds)} x "
+        + (f"variants [{'; '.join(config.variant_label(i) for i in range(len(config.variants)))}]"
+           if config.variants else f"{config.sweep_name} {list(config.sweep_values)}")
+        + f") num_envs={config.num_envs} "
         f"grad_steps={config.grad_steps} steps/run={config.trained_steps} on {jax.devices()[0].platform}",
         flush=True,
     )
@@ -84,7 +87,8 @@ def main(argv: list[str]) -> int:
           f"{result.train_seconds:.1f} s ({trained * config.num_runs / max(result.train_seconds, 1e-9):,.0f} env steps/s)")
     for row in result.rows[-config.num_runs:]:
         ret, success = _number(row["episode_return_mean"]), _number(row["success_rate"])
-        print(f"  run {row['run']} seed={row['seed']} {config.row_key}={row[config.row_key]}: return {ret} success {success}"
+        variant = f" variant {row['variant']}" if "variant" in row else ""
+        print(f"  run {row['run']} seed={row['seed']} {config.row_key}={row[config.row_key]}{variant}: return {ret} success {success}"
               + (" (no episode ended in the last chunk)" if ret == "n/a" else ""))
     print(f"run directory: {run_dir}")
     print(f"evaluate with: python -m relara_jax.evaluate run={shlex.quote(run_dir)}", flush=True)

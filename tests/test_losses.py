@@ -77,11 +77,14 @@ def test_log_std_is_squashed_into_its_range():
     np.testing.assert_allclose(np.asarray(log_std0), -1.5, atol=1e-6)  # tanh(0) = 0: midpoint of [-5, 2]
 
 
-@pytest.mark.parametrize("bootstrap_truncation", [True, False])
+@pytest.mark.parametrize("bootstrap_truncation", [True, False, 1.0, 0.0])
 def test_discount_mask_bootstraps_through_truncation_and_stops_at_termination(setup, bootstrap_truncation):
-    mask = np.asarray(discount_mask(setup["batch"], bootstrap_truncation))
     expected = [1.0, 1.0, 0.0, 1.0, 1.0] if bootstrap_truncation else [1.0, 0.0, 0.0, 1.0, 0.0]
-    np.testing.assert_array_equal(mask, expected)
+    if isinstance(bootstrap_truncation, bool):
+        mask = discount_mask(setup["batch"], bootstrap_truncation)
+    else:  # the per-run switch of a variants program: a traced float
+        mask = jax.jit(discount_mask)(setup["batch"], jnp.float32(bootstrap_truncation))
+    np.testing.assert_array_equal(np.asarray(mask), expected)
 
 
 def policy_critic_by_hand(s, beta, gamma, alpha, mask, key, shaping):
@@ -107,11 +110,11 @@ def policy_critic_by_hand(s, beta, gamma, alpha, mask, key, shaping):
 @pytest.mark.parametrize("beta", [0.0, 0.3])
 def test_policy_critic_loss_by_hand(setup, shaping, beta):
     s = setup
-    losses = make_losses(s["policy"], s["reward"], shaping=shaping, reward_input="sa")
+    losses = make_losses(s["policy"], s["reward"], reward_input="sa")
     key = jax.random.PRNGKey(11)
     mask = discount_mask(s["batch"], True)
     loss, metrics = losses.policy_critic(s["pa_critic"], s["pa_target"], s["pa_actor"], 0.7, s["ra_actor"], s["batch"],
-                                         key, beta, 0.9, mask)
+                                         key, beta, 0.9, mask, shaping == "batch_mean")
     expected = policy_critic_by_hand(s, beta, 0.9, 0.7, np.asarray(mask, np.float64), key, shaping)
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
     assert np.isfinite(float(metrics["suggested_reward_mean"]))
@@ -122,11 +125,11 @@ def test_batch_mean_gradient_equals_the_broadcast_loss_gradient(setup):
     s = setup
     beta, gamma, alpha, key = 0.4, 0.99, 0.2, jax.random.PRNGKey(5)
     mask = discount_mask(s["batch"], True)
-    losses = make_losses(s["policy"], s["reward"], shaping="batch_mean", reward_input="sa")
+    losses = make_losses(s["policy"], s["reward"], reward_input="sa")
 
-    def ours(critic):
+    def ours(critic):  # the per-run switch as the trainer passes it: a traced 1.0
         return losses.policy_critic(critic, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"], s["batch"], key,
-                                    beta, gamma, mask)[0]
+                                    beta, gamma, mask, jnp.float32(1.0))[0]
 
     def broadcast(critic):
         key_next, key_shaping = jax.random.split(key)
@@ -143,9 +146,8 @@ def test_batch_mean_gradient_equals_the_broadcast_loss_gradient(setup):
     for a, b in zip(jax.tree.leaves(g_ours), jax.tree.leaves(g_broadcast), strict=False):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     # and it differs from the per-sample gradient: the quirk changes the learning signal
-    per_sample = make_losses(s["policy"], s["reward"], shaping="per_sample", reward_input="sa")
-    g_per = jax.grad(lambda c: per_sample.policy_critic(c, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"],
-                                                        s["batch"], key, beta, gamma, mask)[0])(s["pa_critic"])
+    g_per = jax.grad(lambda c: losses.policy_critic(c, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"],
+                                                    s["batch"], key, beta, gamma, mask, jnp.float32(0.0))[0])(s["pa_critic"])
     # (bias gradients agree, as both targets have the same batch mean; kernel gradients do not)
     assert any(not np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_ours), strict=False))
 
@@ -157,7 +159,7 @@ def test_reward_critic_loss_by_hand(setup, reward_input):
     reward = linear_agent(obs_size, [-1.0], [1.0])
     actor, critic = reward.init(jax.random.PRNGKey(21))
     target_critic = reward.critic.init(jax.random.PRNGKey(22), jnp.zeros((1, obs_size)), jnp.zeros((1, 1)))
-    losses = make_losses(s["policy"], reward, shaping="per_sample", reward_input=reward_input)
+    losses = make_losses(s["policy"], reward, reward_input=reward_input)
     key, gamma, alpha = jax.random.PRNGKey(9), 0.95, 0.3
     mask = discount_mask(s["batch"], True)
     loss, _ = losses.reward_critic(critic, target_critic, actor, alpha, s["batch"], key, gamma, mask)
@@ -176,7 +178,7 @@ def test_reward_critic_loss_by_hand(setup, reward_input):
 
 def test_actor_and_alpha_losses_by_hand(setup):
     s = setup
-    losses = make_losses(s["policy"], s["reward"], shaping="per_sample", reward_input="sa")
+    losses = make_losses(s["policy"], s["reward"], reward_input="sa")
     key, alpha = jax.random.PRNGKey(13), 0.25
     loss, metrics = losses.policy_actor(s["pa_actor"], s["pa_critic"], alpha, s["batch"], key)
     b = f64(s["batch"])
@@ -196,7 +198,7 @@ def test_actor_and_alpha_losses_by_hand(setup):
 
 def test_reward_actor_sees_state_and_action(setup):
     s = setup
-    losses = make_losses(s["policy"], s["reward"], shaping="per_sample", reward_input="sa")
+    losses = make_losses(s["policy"], s["reward"], reward_input="sa")
     key = jax.random.PRNGKey(17)
     loss, _ = losses.reward_actor(s["ra_actor"], s["ra_critic"], 0.1, s["batch"], key)
     b = f64(s["batch"])

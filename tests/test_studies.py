@@ -1,6 +1,7 @@
 """CPU smoke test of experiments/studies.py and experiments/report.py: a tiny Table 1 on mountain_car."""
 
 import csv
+import json
 
 from _experiments import load as _load
 
@@ -118,3 +119,40 @@ def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
             np.testing.assert_allclose(field[key][run], expected, atol=0.12)
     assert not np.allclose(field["mode"][0], field["mode"][1])  # two seeds, two reward agents
     assert jax.tree.leaves(state.runs.reward_agent.actor_params)[0].shape[0] == 2
+
+
+def test_variants_of_several_studies_train_as_one_program(tmp_path):
+    """Table 3's halves, Table 4's βs and the batch-mean quirk differ only in per-run settings:
+    one program of seeds x 8 variants; each CSV gets its own runs, numbered as if alone."""
+    studies = _load("studies")
+    out = tmp_path / "results"
+    tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=200", "policy_agent.batch_size=16",
+            "reward_agent.batch_size=16", "policy_agent.burn_in=50", "reward_agent.burn_in=20",
+            "policy_agent.buffer_size=1000", "reward_agent.buffer_size=1000", "env.overrides.episode_length=40"]
+    argv = ["table3", "table4", "quirks", "--tasks", "mountain_car", "--seeds", "2", "--total-steps", "400",
+            "--variants", "first_half", "second_half", "beta_sweep", "batch_mean", "--extra", *tiny, "--out", str(out)]
+    args = studies.parse_args(argv)
+    from relara_jax.cli import compose
+
+    items = [studies.Item(s, "mountain_car", v, o, compose(studies.overrides_for(args, "mountain_car", o)))
+             for s, v in (("table3", "first_half"), ("table3", "second_half"), ("table4", "beta_sweep"),
+                          ("quirks", "batch_mean")) for o in [dict(studies.STUDIES[s])[v]]]
+    programs = studies.plan_programs(items, max_runs=64)
+    assert len(programs) == 1 and programs[0][0].num_runs == 2 * 8
+    assert len(studies.plan_programs(items, max_runs=10)) == 3  # whole items per program, at most 10 runs each
+
+    assert studies.main(argv) == 0
+    expected = {("table3", "first_half"): 1, ("table3", "second_half"): 1, ("table4", "beta_sweep"): 5,
+                ("quirks", "batch_mean"): 1}
+    for (study, variant), count in expected.items():
+        rows = list(csv.DictReader((out / study / f"mountain_car__{variant}.csv").open()))
+        assert len(rows) == 2 * 2 * count  # chunks x seeds x its variants
+        assert sorted({int(r["run"]) for r in rows}) == list(range(2 * count))
+        for r in rows:
+            run = int(r["run"])
+            assert int(r["seed"]) == run // count and r["variant"] == variant
+            assert float(r["beta"]) == (studies.BETAS[run % count] if count > 1 else 0.2)
+            assert float(r["aggregate_steps_per_s"]) > 15 * float(r["steps_per_s"])  # the program's 16 runs
+        meta = json.loads((out / study / f"mountain_car__{variant}.json").read_text())
+        assert meta["num_runs"] == 2 * count and meta["program"]["num_runs"] == 16
+        assert len(meta["program"]["items"]) == 4 and meta["config"]["variants"] == []

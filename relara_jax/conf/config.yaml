@@ -16,6 +16,8 @@ chunk_steps: 10000        # env steps per compiled chunk (one metrics row per ch
 gamma: 0.99
 shaping: per_sample       # per_sample (paper Eq. 5) | batch_mean (the authors' code, quirk 1)
 bootstrap_truncation: true  # false: treat time limits as terminal (the authors' code, quirk 2)
+variants: []              # runs that differ in beta, shaping, bootstrap_truncation, reward_agent.active or the
+                          # agents' alpha_lr, in one program: variants=[{},{shaping:batch_mean},{beta:0.4}] (x seeds)
 matmul_precision: default   # default | tensorfloat32 | bfloat16 | float32: matmul precision in the compiled chunk
 out_dir: runs             # each run writes runs/<run_name>/
 run_name: null            # default: <env>-<date>-<time>
