@@ -156,3 +156,14 @@ def test_variants_of_several_studies_train_as_one_program(tmp_path):
         meta = json.loads((out / study / f"mountain_car__{variant}.json").read_text())
         assert meta["num_runs"] == 2 * count and meta["program"]["num_runs"] == 16
         assert len(meta["program"]["items"]) == 4 and meta["config"]["variants"] == []
+    # the report's wall-clock table gives the shared program's runs, and Table 4 its five βs
+    report = _load("report")
+    doc = tmp_path / "results.md"
+    doc.write_text("# Results\n")
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    wall = text[text.index("<!-- BEGIN results-wallclock -->"):text.index("<!-- END results-wallclock -->")]
+    assert "| table4 | `mountain_car` | beta_sweep (one program of 16 runs with 3 other variants) |" in wall
+    table4 = text[text.index("<!-- BEGIN results-table4 -->"):text.index("<!-- END results-table4 -->")]
+    car = next(line for line in table4.splitlines() if line.startswith("| MountainCar (`mountain_car`)"))
+    assert car.count("not yet run") == 0
