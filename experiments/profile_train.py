@@ -4,8 +4,9 @@ preset at 1 and at 32 vmapped runs, summarised by kernel on the device.
     python experiments/profile_train.py                      # ant_far, runs 1 and 32
     python experiments/profile_train.py --runs 32 --iterations 3 --traces $OUT/traces
 
-For each run count: the chunk is compiled for a short chunk (`--iterations` iterations), two
-chunks run to pass the burn-in and warm up, and the third is traced with `jax.profiler.trace`.
+For each run count: the chunk is compiled for a short chunk (`--iterations` iterations; every
+count compiles at once, in threads), two chunks run to pass the burn-in and warm up (the
+second is timed untraced), and the third is traced with `jax.profiler.trace`.
 The trace (an `.xplane.pb`, readable by TensorBoard's or XProf's profile tool) is parsed with
 `jax.profiler.ProfileData`: the device's kernels are summed by name and by a coarse kind read
 from the name (matmul, fusion, reduction, gather/scatter, copy, other), against the chunk's
@@ -105,16 +106,20 @@ def summarise(events: list[tuple[str, int]], wall_s: float, iterations: int, top
     }
 
 
-def profile(config, iterations: int, trace_dir: str, top: int) -> dict:
+def profile(config, iterations: int, trace_dir: str, top: int, prepared=None) -> dict:
+    """`prepared`: `_bench_util.compile_trainer(config)`'s result, compiled ahead."""
     import jax
 
     from relara_jax import runner
 
-    trainer, compiled, compile_s = bu.compile_trainer(config, check_memory=True)
+    trainer, compiled, compile_s = prepared or bu.compile_trainer(config, check_memory=True)
     state = runner.init_state(trainer, None)
-    for _ in range(2):  # past the burn-in (the chunk's first iterations) and warm
-        state, _metrics = compiled(state)
+    state, _metrics = compiled(state)  # past the burn-in (the chunk's first iterations)
     jax.block_until_ready(state)
+    t0 = time.perf_counter()  # the same chunk untraced: the profiler's own overhead is not in it
+    state, _metrics = compiled(state)
+    jax.block_until_ready(state)
+    untraced = time.perf_counter() - t0
     os.makedirs(trace_dir, exist_ok=True)
     with jax.profiler.trace(trace_dir):
         t0 = time.perf_counter()
@@ -124,7 +129,7 @@ def profile(config, iterations: int, trace_dir: str, top: int) -> dict:
     paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True), key=os.path.getmtime)
     where, events = device_events(paths[-1])
     return {"runs": config.num_runs, "compile_s": compile_s, "where": where, "trace": paths[-1],
-            **summarise(events, wall, iterations, top)}
+            "untraced_ms_per_iteration": 1e3 * untraced / iterations, **summarise(events, wall, iterations, top)}
 
 
 def section(results: list[dict], args, command: str) -> str:
@@ -132,14 +137,17 @@ def section(results: list[dict], args, command: str) -> str:
              bu.run_header(command=command), "",
              "One traced chunk of the default preset (and the command's overrides) on `" + args.env +
              f"` ({args.iterations} iterations, after two "
-             "warm-up chunks that also pass the burn-in). Busy: the sum of the device's kernel times (kernels on "
-             "different streams may overlap, so busy can exceed wall). Kinds are read from kernel names.", ""]
-    header = ["runs", "wall ms/iteration", "busy ms/iteration", "kernels/iteration"] + \
+             "warm-up chunks that also pass the burn-in). Untraced: the second warm-up chunk's wall time, "
+             "without the profiler's overhead; traced: the traced chunk's. Busy: the sum of the device's kernel "
+             "times (kernels on different streams may overlap, so busy can exceed wall). Kinds are read from "
+             "kernel names. Run counts that did not finish in the command's time are missing.", ""]
+    header = ["runs", "untraced ms/iteration", "traced ms/iteration", "busy ms/iteration", "kernels/iteration"] + \
         [f"{k} ms" for k, _ in KINDS] + ["other ms", "compile s"]
     rows = []
     for r in results:
         kinds = r["by_kind_ms_per_iteration"]
-        rows.append([r["runs"], f"{r['wall_ms_per_iteration']:.2f}", f"{r['busy_ms_per_iteration']:.2f}",
+        rows.append([r["runs"], f"{r['untraced_ms_per_iteration']:.2f}", f"{r['wall_ms_per_iteration']:.2f}",
+                     f"{r['busy_ms_per_iteration']:.2f}",
                      f"{r['kernels_per_iteration']:.0f}"] + [f"{kinds.get(k, 0.0):.2f}" for k, _ in KINDS] +
                     [f"{kinds.get('other', 0.0):.2f}", f"{r['compile_s']:.1f}"])
     lines += [bu.markdown_table(header, rows), ""]
@@ -164,17 +172,26 @@ def main(argv=None) -> int:
                                 f"total_steps={base.num_envs * args.iterations * 3}", "progress=false",
                                 "tensorboard=false"] + args.extra))
     trace_root = args.traces or tempfile.mkdtemp(prefix="relara_profile_")
+    command = bu.display_command("experiments/profile_train.py", sys.argv[1:] if argv is None else argv, ROOT)
+    # Every run count compiles at once, in threads; profiling starts when all have compiled, so
+    # that no compile competes with a traced chunk for the host.
+    ahead = bu.CompileAhead([lambda c=c: bu.compile_trainer(c, check_memory=True) for c in configs], len(configs))
+    ahead.prefetch(len(configs))
+    ahead.wait_all()
     results = []
-    for count, config in zip(counts, configs, strict=True):
-        result = profile(config, args.iterations, os.path.join(trace_root, f"runs{count}"), args.top)
+    for index, (count, config) in enumerate(zip(counts, configs, strict=True)):
+        result = profile(config, args.iterations, os.path.join(trace_root, f"runs{count}"), args.top,
+                         prepared=ahead.get(index)[0])
         results.append(result)
-        print(f"{count} run(s): wall {result['wall_ms_per_iteration']:.2f} ms/iteration, device busy "
+        # written after every run count, so a command stopped by its time limit keeps what finished
+        bu.write_section(args.doc, "profile", section(results, args, command), title="Performance")
+        print(f"{count} run(s): untraced {result['untraced_ms_per_iteration']:.2f} ms/iteration, traced "
+              f"{result['wall_ms_per_iteration']:.2f}, device busy "
               f"{result['busy_ms_per_iteration']:.2f} ms, {result['kernels_per_iteration']:.0f} kernels/iteration; "
               + ", ".join(f"{k} {v:.2f} ms" for k, v in result["by_kind_ms_per_iteration"].items()), flush=True)
         for t in result["top"][:5]:
             print(f"    {t['ms_per_iteration']:8.3f} ms  {t['kind']:14s} {t['name'][:100]}")
-    command = bu.display_command("experiments/profile_train.py", sys.argv[1:] if argv is None else argv, ROOT)
-    bu.write_section(args.doc, "profile", section(results, args, command), title="Performance")
+    ahead.close()
     return 0
 
 

@@ -30,6 +30,6 @@ def test_tiny_traced_chunk_writes_its_section(tmp_path):
     assert list((tmp_path / "t" / "runs2").rglob("*.xplane.pb"))
     text = doc.read_text()
     row = next(line for line in text.splitlines() if line.startswith("| 2 |"))
-    wall, busy, kernels = (float(c) for c in row.strip("|").split("|")[1:4])
-    assert wall > 0 and busy > 0 and kernels > 0
+    untraced, wall, busy, kernels = (float(c) for c in row.strip("|").split("|")[1:5])
+    assert untraced > 0 and wall > 0 and busy > 0 and kernels > 0
     assert "Top kernels, 2 run(s)" in text
