@@ -239,6 +239,11 @@ def plan_programs(items: list[Item], max_runs: int) -> list[tuple[Any, list[Item
     return sorted(programs, key=lambda p: min(order[id(i)] for i in p[1]))
 
 
+def programs_for(args, items: list[Item]) -> list[tuple[Any, list[Item]]]:
+    """`plan_programs` under the command's `--max-runs`, or one program per item with `--no-merge`."""
+    return plan_programs(items, args.max_runs) if args.merge else [(it.config, [it]) for it in items]
+
+
 def item_rows(config, item: Item, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The item's rows of a (possibly merged) program, renumbered as if it had trained alone:
     run = seed position x the item's variant count + its variant position."""
@@ -306,7 +311,7 @@ def run_program(args, config, items: list[Item], card: str, prepared=None) -> li
     total_s = time.perf_counter() - t0
     program = None
     if config.variants:
-        program = {"num_runs": config.num_runs, "variants": [config.variant_label(i) for i in range(len(config.variants))],
+        program = {"num_runs": config.num_runs, "variants": config.variant_labels,
                    "items": [it.name for it in items]}
     metas = []
     for item, path in zip(items, paths, strict=True):
@@ -387,7 +392,7 @@ def main(argv=None) -> int:
                     overrides = overrides_for(args, task, extra)
                     print(f"{study} {task} {variant}: {' '.join(overrides)}")
                     items.append(Item(study, task, variant, overrides, compose(overrides)))
-        for config, group in plan_programs(items, args.max_runs) if args.merge else [(i.config, [i]) for i in items]:
+        for config, group in programs_for(args, items):
             print(f"program of {config.num_runs} runs: {', '.join(it.name for it in group)}")
         return 0
 
@@ -408,7 +413,7 @@ def main(argv=None) -> int:
                     print(f"[{study}] {task} {variant}: same config as {reused}; reused, not trained", flush=True)
                     continue
                 todo.append(Item(study, task, variant, overrides, config))
-    programs = plan_programs(todo, args.max_runs) if args.merge else [(it.config, [it]) for it in todo]
+    programs = programs_for(args, todo)
     for config, items in programs:
         if len(items) > 1:
             print(f"one program of {config.num_runs} runs for {', '.join(it.name for it in items)}", flush=True)

@@ -213,6 +213,14 @@ class TrainConfig:
             return ""
         return ",".join(f"{k}={_show(v)}" for k, v in self.variants[index]) or "base"
 
+    @property
+    def variant_labels(self) -> list[str]:
+        return [self.variant_label(i) for i in range(len(self.variants))]
+
+    def run_variant_label(self, run: int) -> str:
+        """The label of run `run`'s variant ("" without variants)."""
+        return self.variant_label(self.run_variant(run))
+
     def split_variants(self) -> tuple[TrainConfig, tuple[tuple[tuple[str, Any], ...], ...]]:
         """This config as (program, variants): the program has every VARIANT_KEYS setting at
         its default, and each variant holds the settings of one group of runs that differ from

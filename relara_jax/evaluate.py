@@ -256,7 +256,7 @@ def summary_rows(config, runs, stats) -> list[dict[str, Any]]:
             "run": int(run),
             "seed": int(seed),
             config.row_key: float(value),  # "beta" for ReLara
-            **({"variant": config.variant_label(config.run_variant(run))} if config.variants else {}),
+            **({"variant": config.run_variant_label(run)} if config.variants else {}),
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
             "success_rate": float(np.mean(stats["success"][i])),
@@ -391,7 +391,7 @@ def plot_reward_map(path, s: EvalSetup, axes, values, maps, runs, steps, title):
 
     config = s.config
     labels = [f"run {r} (seed {config.grid[r][0]}, β {config.grid[r][1]:g}"
-              + (f", {config.variant_label(config.run_variant(r))})" if config.variants else ")") for r in runs]
+              + (f", {config.run_variant_label(r)})" if config.variants else ")") for r in runs]
     if len(axes) == 1:
         many_steps = len(steps) > 1
         panels = len(runs) if many_steps else 1

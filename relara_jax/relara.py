@@ -64,12 +64,12 @@ _ALWAYS_UNTIL = 2**31 - 1
 def run_hyper(config: TrainConfig) -> dict[str, np.ndarray]:
     """Every run's `Hyper` fields ([R] arrays, `config.grid` order) from its variant's config."""
     rows = []
-    for run in range(config.num_runs):
+    for run, (_seed, beta) in enumerate(config.grid):  # beta: the run's own (its variant's, or the β grid's)
         c = config.variant_config(config.run_variant(run))
         active, half = c.reward_agent.active, c.total_steps // 2
         window = {"always": (0, _ALWAYS_UNTIL), "first_half": (0, half), "second_half": (half, _ALWAYS_UNTIL)}[active]
         rows.append(dict(
-            beta=c.betas[0] if config.variants else config.grid[run][1], gamma=c.gamma,
+            beta=beta, gamma=c.gamma,
             shaping_from=window[0], shaping_until=window[1], batch_mean=float(c.shaping == "batch_mean"),
             bootstrap_truncation=float(c.bootstrap_truncation), policy_alpha_lr=c.policy_agent.alpha_lr,
             reward_alpha_lr=c.reward_agent.alpha_lr,

@@ -175,7 +175,7 @@ def _finite_check(summary: dict[str, np.ndarray], config: TrainConfig, env_steps
             seed, value = config.grid[run]
             agent, quantity = name.split("/", 1)
             what = "parameters" if quantity == "params_finite" else quantity
-            variant = f", variant {config.variant_label(config.run_variant(run))}" if config.variants else ""
+            variant = f", variant {config.run_variant_label(run)}" if config.variants else ""
             raise NonFiniteError(
                 f"non-finite {what} in the {agent.replace('_', ' ')} of run {run} (seed {seed}, {config.row_key} {value}{variant}) "
                 f"in the chunk ending at env step {env_steps}; training stopped, earlier metrics and checkpoints are kept"
@@ -198,7 +198,7 @@ def chunk_rows(summary: dict[str, np.ndarray], config: TrainConfig, chunk_index:
             "aggregate_steps_per_s": steps_per_second * config.num_runs,
         }
         if config.variants:
-            row["variant"] = config.variant_label(config.run_variant(run))
+            row["variant"] = config.run_variant_label(run)
         for name, values in summary.items():
             row[name] = np.asarray(values)[run].item()
         rows.append(row)

@@ -57,7 +57,7 @@ def main(argv: list[str]) -> int:
     print(
         f"{what}: algo={config.algo} env={config.env} preset={config.preset} runs={config.num_runs} "
         f"(seeds {list(config.seeds)} x "
-        + (f"variants [{'; '.join(config.variant_label(i) for i in range(len(config.variants)))}]"
+        + (f"variants [{'; '.join(config.variant_labels)}]"
            if config.variants else f"{config.sweep_name} {list(config.sweep_values)}")
         + f") num_envs={config.num_envs} "
         f"grad_steps={config.grad_steps} steps/run={config.trained_steps} on {jax.devices()[0].platform}",
