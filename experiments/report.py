@@ -182,6 +182,12 @@ def mean_se(xs):
     return m, math.sqrt(var / len(xs)), len(xs)
 
 
+def _mean(xs):
+    """The mean of the finite values of `xs`; NaN when there are none."""
+    xs = _finite(xs)
+    return sum(xs) / len(xs) if xs else float("nan")
+
+
 def by_run(rows, beta=None):
     runs = defaultdict(list)
     for r in rows:
@@ -199,11 +205,8 @@ def run_stats(rows, beta=None):
     whole, final = [], []
     for chunks in runs.values():
         values = [c["episode_return_mean"] for c in chunks]
-        fin = _finite(values)
-        whole.append(sum(fin) / len(fin) if fin else float("nan"))
-        tail = values[-max(1, math.ceil(0.1 * len(values))):]
-        tail = _finite(tail)
-        final.append(sum(tail) / len(tail) if tail else float("nan"))
+        whole.append(_mean(values))
+        final.append(_mean(values[-max(1, math.ceil(0.1 * len(values))):]))
     steps = max(c["env_steps"] for chunks in runs.values() for c in chunks)
     return mean_se(whole), mean_se(final), int(steps)
 
@@ -437,7 +440,7 @@ def section_table4(results, data, _doc_dir):
                      "task are one vmapped program.", beta_mode=True)
 
 
-def _comparison(results, data, study, title, variants, note):
+def _comparison(results, data, study, title, variants, note, extra=()):
     data = data.get(study, {})
     lines, cards = header_lines(results, study, data, COMMANDS[study])
     note = " ".join(x for x in (note, alias_note(study)) if x)
@@ -464,7 +467,8 @@ def _comparison(results, data, study, title, variants, note):
                           f"{last['wall_time']:.1f}"])
     if not table:
         table = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in variants.values()]
-    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards, results, study), ""])
+    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", *extra,
+                      honesty(cards, results, study), ""])
 
 
 def section_quirks(results, data, _doc_dir):
@@ -477,12 +481,60 @@ def section_quirks(results, data, _doc_dir):
                        "compilation.")
 
 
+def rows_until(rows, seconds):
+    """The rows of the chunks that had ended by `seconds` of training (`wall_time` <= seconds)."""
+    return [r for r in rows if r["wall_time"] <= seconds]
+
+
+def at_wall_clock(task, rows, seconds):
+    """(env steps per run reached by `seconds` of training, the return over the chunks so far:
+    the whole-training statistic of `run_stats` restricted to those chunks)."""
+    done = rows_until(rows, seconds)
+    if not done:
+        return f"no chunk finished by {seconds:.1f} s", "–"
+    steps = f"{int(max(r['env_steps'] for r in done)):,}"
+    if len(done) == len(rows):
+        steps += f" (finished at {max(r['wall_time'] for r in rows):.1f} s)"
+    return steps, fmt_task(task, run_stats(done)[0])
+
+
+def presets_wall_clock(data):
+    """The presets at equal wall clock: at the paper preset's train wall time T, and at the
+    parallel preset's T2, the env steps each had reached and its return so far."""
+    presets, table1 = data.get("presets", {}), data.get("table1", {})
+    header = ["Task", "budget", "variant", "card", "env steps/run by then", "return (chunks so far)"]
+    table = []
+    for task in TASKS:
+        sources = [("preset=paper", presets.get((task, "paper"))), ("preset=parallel", presets.get((task, "parallel"))),
+                   ("preset=parallel, Table 1's 1M-step runs", table1.get((task, "relara")))]
+        if not (sources[0][1] or sources[1][1]):
+            continue
+        for (_, rows), budget in zip(sources[:2], ("T = the paper preset's", "T2 = the parallel preset's"), strict=True):
+            if not rows:
+                table.append([f"`{task}`", f"{budget} train wall time", NOT_RUN, "", NOT_RUN, NOT_RUN])
+                continue
+            seconds = max(r["wall_time"] for r in rows)
+            for label, other in sources:
+                cells = at_wall_clock(task, other, seconds) if other else (NOT_RUN, NOT_RUN)
+                table.append([f"`{task}`", f"{budget} train wall time, {seconds:.1f} s", label,
+                              other[0].get("card", "") if other else "", *cells])
+    return ["### At equal wall clock", "",
+            "T is the paper preset's train wall time, T2 the parallel preset's (this study's runs). At each: "
+            "the env steps per run of the last chunk that had ended by then, and the average episodic return "
+            "over the chunks so far (per run, then mean ± s.e. across seeds); a run that ended before the "
+            "budget is marked finished, with its own time. Compare seconds only between rows of the same card.", "",
+            bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
+
+
 def section_presets(results, data, _doc_dir):
-    return _comparison(results, data, "presets", "Presets: parallel vs paper at equal env steps",
+    return _comparison(results, data, "presets", "Presets: parallel vs paper at equal env steps and at equal wall clock",
                        {"parallel": "preset=parallel", "paper": "preset=paper"},
                        "The same env steps per run with the default massively parallel preset and the paper's "
                        "one-env, one-update-per-step preset; the wall clock of each is recorded (the chunk sizes "
-                       "are chosen so that both train the same env steps).")
+                       "are chosen so that both train the same env steps). The wall clock is training time from "
+                       "the first chunk's start and excludes compilation; the parallel preset's 1M-step figures "
+                       "come from Table 1's ReLara runs (the same preset and β, trained longer).",
+                       extra=presets_wall_clock(data))
 
 
 def final_value(rows, key):

@@ -64,9 +64,10 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
         ("batch_mean", ["beta=0.2", "shaping=batch_mean", "bootstrap_truncation=true"]),
         ("no_bootstrap", ["beta=0.2", "shaping=per_sample", "bootstrap_truncation=false"]),
     ],
-    # chunk_steps=10240 for the paper preset: with a total that is a multiple of 102400 (the parallel
-    # preset's chunk) both presets train exactly the same env steps; the chunk size changes no maths.
-    "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=10240"])],
+    # chunk_steps=2048 for the paper preset: with a total that is a multiple of 102400 (the parallel
+    # preset's chunk) both presets train exactly the same env steps, and a row every 2048 env steps
+    # (a few seconds) lets report.py compare the presets at equal wall clock; the chunk size changes no maths.
+    "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=2048"])],
     # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
     # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
     # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).

@@ -167,3 +167,66 @@ def test_variants_of_several_studies_train_as_one_program(tmp_path):
     table4 = text[text.index("<!-- BEGIN results-table4 -->"):text.index("<!-- END results-table4 -->")]
     car = next(line for line in table4.splitlines() if line.startswith("| MountainCar (`mountain_car`)"))
     assert car.count("not yet run") == 0
+
+
+def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
+    """Synthetic presets CSVs (no training): the equal-wall-clock table of the presets section."""
+    report = _load("report")
+    out = tmp_path / "results"
+    nan = float("nan")
+
+    def write(study, variant, chunks):  # chunks: (env_steps, wall_time, (return of run 0, return of run 1))
+        (out / study).mkdir(parents=True, exist_ok=True)
+        with (out / study / f"mountain_car__{variant}.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
+                        "episode_return_mean", "compile_s", "card", "date"])
+            for chunk, (steps, wall, returns) in enumerate(chunks):
+                for run, ret in enumerate(returns):
+                    w.writerow([variant, "mountain_car", run, run, 0.2, chunk, steps, wall, 100.0,
+                                "" if ret != ret else ret, 5.0, "test card", "2026-01-01 00:00 UTC"])
+
+    # the paper preset: T = 40 s; the parallel preset: T2 = 20 s, exactly the paper preset's second chunk
+    write("presets", "paper", [(2048, 10.0, (nan, 2.0)), (4096, 20.0, (1.0, nan)), (6144, 30.0, (3.0, 4.0)),
+                               (8192, 40.0, (5.0, 6.0))])
+    write("presets", "parallel", [(4096, 12.0, (0.5, 2.0)), (8192, 20.0, (1.5, 4.0))])
+    write("table1", "relara", [(102400 * k, 15.0 * k, (float(k), k + 2.0)) for k in range(1, 5)])
+    doc = tmp_path / "results.md"
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    section = text[text.index("<!-- BEGIN results-presets -->"):text.index("<!-- END results-presets -->")]
+    clock = section[section.index("### At equal wall clock"):]
+    cells = {}
+    for line in clock.splitlines():
+        if line.startswith("| `mountain_car`"):
+            _, budget, variant, card, steps, ret = [c.strip() for c in line.strip("|").split("|")]
+            assert card == "test card"
+            cells[(budget.split()[0], variant)] = (steps, ret.split(" (/100")[0])
+    paper, parallel, long = "preset=paper", "preset=parallel", "preset=parallel, Table 1's 1M-step runs"
+    assert cells == {
+        # at T = 40 s: the paper preset's whole run (run means 3 and 4); the parallel preset had
+        # finished at 20 s (run means 1 and 3); Table 1's runs had ended 2 chunks (run means 1.5 and 3.5)
+        ("T", paper): ("8,192 (finished at 40.0 s)", "3.50 ± 0.50"),
+        ("T", parallel): ("8,192 (finished at 20.0 s)", "2.00 ± 1.00"),
+        ("T", long): ("204,800", "2.50 ± 1.00"),
+        # at T2 = 20 s: the paper preset's first two chunks, one finite return each (1 and 2)
+        ("T2", paper): ("4,096", "1.50 ± 0.50"),
+        ("T2", parallel): ("8,192 (finished at 20.0 s)", "2.00 ± 1.00"),
+        ("T2", long): ("102,400", "2.00 ± 1.00"),
+    }
+    assert "T = the paper preset's train wall time, 40.0 s" in clock
+    assert "T2 = the parallel preset's train wall time, 20.0 s" in clock
+    # the equal-env-steps table is still there, above it
+    assert "| `mountain_car` | preset=paper | 8192 | 3.50 ± 0.50" in section
+
+    paper_rows = report.load(str(out))["presets"][("mountain_car", "paper")]
+    assert report.at_wall_clock("mountain_car", paper_rows, 9.9) == ("no chunk finished by 9.9 s", "–")
+
+    # a task without presets data has no rows; no presets data at all: "not yet run"
+    assert "`ant_far`" not in clock
+    for path in (out / "presets").iterdir():
+        path.unlink()
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    section = text[text.index("<!-- BEGIN results-presets -->"):text.index("<!-- END results-presets -->")]
+    assert "### At equal wall clock" in section and "| not yet run | not yet run |" in section
