@@ -1,0 +1,34 @@
+"""experiments/flops_train.py: the split of a compiled chunk's FLOPs into env step and gradient steps."""
+
+import pytest
+from _experiments import load
+
+TINY = ["num_envs=16", "grad_steps=3", "chunk_steps=32", "total_steps=64", "policy_agent.buffer_size=256",
+        "reward_agent.buffer_size=256"]
+
+
+def _split(probe, batch):
+    ft = load("flops_train")
+    extra = TINY + [f"policy_agent.batch_size={batch}", f"reward_agent.batch_size={batch}"]
+    return ft.split(ft.parse_args(["--env", "mountain_car", "--probe-envs", str(probe), "--extra", *extra]))
+
+
+def test_the_split_does_not_depend_on_the_probe():
+    a, b = _split(4, 16), _split(8, 16)
+    for key in ("env_step", "grad", "policy_grad", "reward_grad"):
+        assert a[key] > 0
+        assert a[key] == pytest.approx(b[key], rel=0.02), key  # the env share is linear in the env count
+    assert a["iteration"] == pytest.approx(a["env_step"] + 3 * a["grad"])
+
+
+@pytest.mark.slow
+def test_a_gradient_step_scales_with_the_batch():
+    # A gradient step's matmuls are linear in the batch: twice the batch, about twice the FLOPs.
+    a, double = _split(4, 16), _split(4, 32)
+    assert double["grad"] / a["grad"] == pytest.approx(2.0, rel=0.05)
+    assert double["env_step"] == pytest.approx(a["env_step"], rel=0.02)
+
+
+def test_a_probe_outside_the_env_count_is_refused():
+    with pytest.raises(SystemExit, match="--probe-envs must be between 1 and num_envs - 1"):
+        _split(16, 16)
