@@ -7,7 +7,10 @@ XLA's cost analysis counts the body of a loop once, so the chunk's count is one 
 `num_envs` envs plus one gradient step of each agent. Two compiles separate them: at
 `num_envs` and at a small `--probe-envs`, the difference is the envs' share (linear in their
 number: the physics and both agents' actors choosing actions), and the rest is one gradient
-step. The same two compiles with `reward_agent=off` give the policy agent's gradient step. One iteration is then the env step plus `grad_steps`
+step. The same two compiles with `reward_agent=off` give the policy agent's gradient step.
+A conditional counts as if its branch ran at every step, so the compiles set
+`policy_frequency=1`: the actors update `policy_frequency` times every `policy_frequency`-th
+gradient step, one round per step on average, and that average is what the figures give. One iteration is then the env step plus `grad_steps`
 gradient steps, and R vmapped runs do R times that arithmetic. The figures are FLOPs of the
 program, not of a card: the compile runs on the CPU, and nothing is allocated. Writes the
 `flops` section of docs/performance.md.
@@ -61,8 +64,11 @@ def chunk_flops(overrides: list[str]) -> float:
 def split(args) -> dict:
     from relara_jax.cli import compose
 
-    base = [f"env={args.env}", *args.extra]
-    config = compose(base)
+    config = compose([f"env={args.env}", *args.extra])
+    # The cost analysis counts a conditional's branch as if it ran at every step. The actors' branch
+    # runs `policy_frequency` rounds every `policy_frequency`-th gradient step, one round per step on
+    # average, which is what a compile with policy_frequency=1 counts.
+    base = [f"env={args.env}", *args.extra] + [f"{agent}.policy_frequency=1" for agent in ("policy_agent", "reward_agent")]
     n, probe = config.num_envs, args.probe_envs
     if not 0 < probe < n:
         raise SystemExit(f"--probe-envs must be between 1 and num_envs - 1 ({n - 1}), got {probe}")
@@ -104,7 +110,9 @@ def main(argv=None) -> int:
         f"batch {f['batch']}), from XLA's cost analysis of a CPU compile: the card does not change them. "
         "A loop body counts once, so two compiles at different env counts separate the collection (physics "
         "and both actors) from the gradient step, and the same two with `reward_agent=off` give the policy "
-        "agent's share.", "",
+        "agent's share. A conditional counts as if its branch ran at every step, so the compiles set "
+        "`policy_frequency=1`: one actor round per gradient step, the average of `policy_frequency` rounds "
+        "every `policy_frequency`-th step.", "",
         table, ""])
     bu.write_section(args.doc, "flops", body, title="Performance")
     print(f"wrote the flops section of {os.path.relpath(args.doc, ROOT)}")
