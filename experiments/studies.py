@@ -112,7 +112,7 @@ def parse_args(argv=None):
     p.add_argument("--variants", nargs="*", default=None, help="only these variants of the study")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--force", action="store_true", help="re-run variants whose CSV exists")
-    p.add_argument("--budget-min", type=float, default=None, help="start no variant after this many minutes")
+    p.add_argument("--budget-min", type=float, default=None, help="start no variant after this many minutes, counted from the start of the script (compilation included: the first program compiles before anything trains)")
     p.add_argument("--dry-run", action="store_true", help="print the overrides of each variant and stop")
     p.add_argument("--max-runs", type=int, default=64,
                    help="most runs in one merged program (variants differing only in beta, shaping, truncation rule, "
