@@ -26,7 +26,9 @@ so an interrupted variant is re-run from the start. A variant whose composed con
 another study's variant (`ALIASES`: the R(s, a), "always" and default-quirks columns are Table 1's
 ReLara runs) is not trained again; `report.py` reads the other study's CSV, and the config is
 compared at run time, so a drifting alias runs instead of being reused. `--budget-min` stops before starting a
-variant once that many minutes have passed. `--extra key=value ...` is appended to every
+variant once that many minutes have passed (compilation included); `--time-limit-min` starts a
+program only if its training, estimated from earlier sidecars of the same task and sizes, fits in
+what is left, so that a time limit never cuts a program short. `--extra key=value ...` is appended to every
 variant's overrides (it wins over the study's own settings). `experiments/report.py` turns the
 CSVs into docs/results.md.
 """
@@ -113,6 +115,10 @@ def parse_args(argv=None):
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     p.add_argument("--force", action="store_true", help="re-run variants whose CSV exists")
     p.add_argument("--budget-min", type=float, default=None, help="start no variant after this many minutes, counted from the start of the script (compilation included: the first program compiles before anything trains)")
+    p.add_argument("--time-limit-min", type=float, default=None,
+                   help="train a program only if its estimated training time fits in what is left of this many "
+                        "minutes (counted from the start); the estimate scales the slowest earlier run of the same "
+                        "task and sizes found under --out by env steps; a program with none starts anyway")
     p.add_argument("--dry-run", action="store_true", help="print the overrides of each variant and stop")
     p.add_argument("--max-runs", type=int, default=64,
                    help="most runs in one merged program (variants differing only in beta, shaping, truncation rule, "
@@ -354,6 +360,39 @@ def run_program(args, config, items: list[Item], card: str, prepared=None) -> li
     return metas
 
 
+def speed_key(config: dict) -> tuple:
+    """What sets a program's training seconds per run and env step: the task, the algorithm and
+    the sizes (the per-run settings of `variants` do not)."""
+    ra = config["reward_agent"]
+    # sidecars written before the baselines existed have no `algo`: they are ReLara or SAC
+    return (config["env"], config.get("algo", "relara"), config["num_envs"], config["grad_steps"],
+            config["policy_agent"]["batch_size"], (ra["batch_size"], ra.get("input", "sa")) if ra["enabled"] else None)
+
+
+def measured_speeds(out: str) -> dict[tuple, float]:
+    """speed_key -> the slowest training seconds per run and env step among the sidecars under
+    `out` (a merged program's sidecar counts the program's runs, which its train seconds cover)."""
+    import glob
+
+    speeds: dict[tuple, float] = {}
+    for path in glob.glob(os.path.join(out, "*", "*__*.json")):
+        with open(path) as f:
+            meta = json.load(f)
+        runs = meta.get("program", {}).get("num_runs", meta["num_runs"])
+        seconds = meta["train_s"] / (runs * meta["trained_steps"])
+        key = speed_key(meta["config"])
+        speeds[key] = max(speeds.get(key, 0.0), seconds)
+    return speeds
+
+
+def estimated_train_s(speeds: dict[tuple, float], config) -> float | None:
+    """A program's training seconds from `measured_speeds`, linear in its runs x env steps (an upper
+    bound when it has more runs than the measured one: vmapped runs share the card better); None
+    when nothing like it was measured."""
+    rate = speeds.get(speed_key(config.to_dict()))
+    return None if rate is None else rate * config.num_runs * config.trained_steps
+
+
 def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
     """The other study's CSV this variant reuses: same composed config, and that CSV exists."""
     from relara_jax.cli import compose
@@ -423,7 +462,7 @@ def main(argv=None) -> int:
     if args.compile_workers > 0:
         jobs = [functools.partial(bu.compile_trainer, config, check_memory=True) for config, _ in programs]
         ahead = bu.CompileAhead(jobs, args.compile_workers)
-    failed = []
+    failed, speeds = [], measured_speeds(args.out) if args.time_limit_min is not None else {}
     try:
         for index, (config, items) in enumerate(programs):
             names = ", ".join(it.name for it in items)
@@ -433,6 +472,12 @@ def main(argv=None) -> int:
                 break
             try:
                 prepared = ahead.get(index)[0] if ahead is not None else None
+                estimate = estimated_train_s(speeds, config)
+                left = None if args.time_limit_min is None else 60 * args.time_limit_min - (time.perf_counter() - start)
+                if left is not None and estimate is not None and estimate > left:
+                    print(f"{names}: not started: its training is estimated at {estimate:.0f} s and {left:.0f} s "
+                          "are left of --time-limit-min; left for the next call", flush=True)
+                    continue
                 run_program(args, config, items, card, prepared=prepared)
             except Exception as error:  # noqa: BLE001 - one program's failure must not lose the others
                 print(f"{names}: FAILED: {type(error).__name__}: {str(error).splitlines()[0]}", flush=True)

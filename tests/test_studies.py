@@ -3,6 +3,7 @@
 import csv
 import json
 
+import pytest
 from _experiments import load as _load
 
 
@@ -230,3 +231,41 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     text = doc.read_text()
     section = text[text.index("<!-- BEGIN results-presets -->"):text.index("<!-- END results-presets -->")]
     assert "### At equal wall clock" in section and "| not yet run | not yet run |" in section
+
+
+def test_a_program_whose_estimated_training_does_not_fit_the_time_limit_is_not_started(tmp_path, capsys):
+    """--time-limit-min: the estimate scales the slowest earlier run of the same task and sizes
+    (a merged program's sidecar counts the program's runs) by runs x env steps."""
+    studies = _load("studies")
+    from relara_jax.cli import compose
+
+    out = tmp_path / "results"
+    tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=200", "policy_agent.batch_size=16", "reward_agent.batch_size=16",
+            "policy_agent.buffer_size=1000", "reward_agent.buffer_size=1000"]
+    config = compose(["env=mountain_car", "seed=[0,1]", "total_steps=400", *tiny])
+    (out / "old").mkdir(parents=True)
+
+    def sidecar(name, config, runs, train_s, program_runs=None):
+        meta = {"config": config.to_dict(), "num_runs": runs, "trained_steps": config.trained_steps, "train_s": train_s}
+        if program_runs:
+            meta["program"] = {"num_runs": program_runs}
+        (out / "old" / f"mountain_car__{name}.json").write_text(json.dumps(meta))
+
+    sidecar("a", config, 2, 8.0)  # 8 s / (2 runs x 400 steps) = 0.01 s per run-step
+    sidecar("b", config, 2, 36.0, program_runs=6)  # 36 s / (6 x 400) = 0.015: the slowest, so it counts
+    sidecar("sac", compose(["env=mountain_car", "reward_agent=off", *tiny]), 1, 1000.0)  # another speed key
+    speeds = studies.measured_speeds(str(out))
+    three = compose(["env=mountain_car", "seed=[0,1,2]", "total_steps=400", *tiny])
+    assert studies.estimated_train_s(speeds, three) == pytest.approx(0.015 * 3 * 400)
+    assert studies.estimated_train_s(speeds, compose(["env=ant_far", *tiny])) is None  # nothing like it measured
+
+    # 18 s estimated for the table2 'sa' program of 3 seeds; 0.05 min (3 s) allowed: it must not start.
+    argv = ["table2", "--tasks", "mountain_car", "--seeds", "3", "--total-steps", "400", "--variants", "sa",
+            "--extra", *tiny, "--out", str(out), "--time-limit-min", "0.05", "--compile-workers", "0"]
+    assert studies.main(argv) == 0
+    assert "not started: its training is estimated at 18 s" in capsys.readouterr().out
+    assert not (out / "table2" / "mountain_car__sa.csv").exists()
+    # With room for the estimate it trains.
+    argv[argv.index("--time-limit-min") + 1] = "10"
+    assert studies.main(argv) == 0
+    assert (out / "table2" / "mountain_car__sa.csv").exists()
