@@ -281,6 +281,12 @@ def card_name(use_jax: bool = True) -> str:
     return f"CPU: {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
 
 
+def program_runs(meta: dict) -> int:
+    """The runs that a study sidecar's `train_s` covers: those of the merged program it trained in,
+    or its own when it had a program to itself."""
+    return meta.get("program", {}).get("num_runs", meta["num_runs"])
+
+
 def utc_now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
 

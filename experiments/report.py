@@ -585,9 +585,8 @@ def section_wallclock(results, data, _doc_dir):
         meta = load_meta(results, study, task, variant)
         if not meta.get("train_s"):
             continue
-        steps, runs, train_s = meta["trained_steps"], meta["num_runs"], meta["train_s"]
+        steps, runs, train_s = meta["trained_steps"], bu.program_runs(meta), meta["train_s"]
         if meta.get("program"):  # trained in a merged program: the seconds are the program's
-            runs = meta["program"]["num_runs"]
             variant = f"{variant} (one program of {runs} runs with {len(meta['program']['items']) - 1} other variants)"
         table.append([study, f"`{task}`", variant, meta.get("card", "?"), runs, f"{steps:,}", f"{train_s:.1f}",
                       f"{meta.get('compile_s', float('nan')):.1f}", bu.fmt_rate(steps / train_s),

@@ -378,8 +378,7 @@ def measured_speeds(out: str) -> dict[tuple, float]:
     for path in glob.glob(os.path.join(out, "*", "*__*.json")):
         with open(path) as f:
             meta = json.load(f)
-        runs = meta.get("program", {}).get("num_runs", meta["num_runs"])
-        seconds = meta["train_s"] / (runs * meta["trained_steps"])
+        seconds = meta["train_s"] / (bu.program_runs(meta) * meta["trained_steps"])
         key = speed_key(meta["config"])
         speeds[key] = max(speeds.get(key, 0.0), seconds)
     return speeds
