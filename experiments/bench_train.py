@@ -34,6 +34,8 @@ def parse_args(argv=None):
     p.add_argument("--grid", default="512:8:512,1024:8:1024,1024:16:1024,2048:16:1024,2048:32:1024,4096:32:2048",
                    help="num_envs:grad_steps:batch candidates for the default preset")
     p.add_argument("--precisions", default="tensorfloat32", help="extra matmul precisions to time (comma-separated)")
+    p.add_argument("--dtypes", default="", help="compute dtypes to time besides float32 (comma-separated: bfloat16)")
+    p.add_argument("--section", default="train", help="the section of --doc to write (another name keeps the train section)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke test")
     p.add_argument("--time-budget", type=float, default=480.0)
     p.add_argument("--json", default=None)
@@ -84,7 +86,8 @@ def main(argv=None):
         label, config = plan[index]
         entry = {"label": label, "num_envs": config.num_envs, "grad_steps": config.grad_steps,
                  "batch": config.policy_agent.batch_size, "runs": config.num_runs,
-                 "reward_agent": config.reward_agent.enabled, "matmul_precision": config.matmul_precision}
+                 "reward_agent": config.reward_agent.enabled, "matmul_precision": config.matmul_precision,
+                 "compute_dtype": config.compute_dtype}
         if over_budget():
             entry["error"] = "skipped: time budget"
             results["configs"].append(entry)
@@ -147,6 +150,10 @@ def main(argv=None):
         for runs in sorted({1, max(run_counts)}):
             plan_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
+    # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype
+    for dtype in [d for d in args.dtypes.split(",") if d]:
+        for runs in sorted({1, max(run_counts)}):
+            plan_trainer(f"parallel, {runs} runs, compute_dtype={dtype}", config_for("parallel", runs, compute_dtype=dtype))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in [int(r) for r in args.paper_runs.split(",") if r]:
@@ -210,6 +217,17 @@ def main(argv=None):
                             for r in sorted(paper) if r != 1 and 1 in paper)
     scale = "; ".join(f"{e['runs']} runs: {e['aggregate_steps_per_s'] / one:.1f}× one run" for e in vm
                       if one and "aggregate_steps_per_s" in e)
+    by_label = {e["label"]: e for e in results["configs"] if "aggregate_steps_per_s" in e}
+    dtype_lines = []
+    for dtype in [d for d in args.dtypes.split(",") if d]:
+        for runs in sorted({1, max(run_counts)}):
+            e = by_label.get(f"parallel, {runs} runs, compute_dtype={dtype}")
+            base = by_label.get("parallel, 1 run" if runs == 1 else f"parallel, {runs} runs")
+            if e and base and one:
+                dtype_lines.append(
+                    f"{runs} run(s) with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env "
+                    f"steps/s, {e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
+                    f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
     body = "\n".join([
         "## Trainer speed (experiments/bench_train.py)",
         "",
@@ -225,6 +243,7 @@ def main(argv=None):
         "",
         f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
         "",
+        *([" ".join(dtype_lines), ""] if dtype_lines else []),
         f"Compilation: {ahead.workers} programs compile at once in threads"
         + (", while earlier ones are timed (--overlap: the timings are perturbed)" if args.overlap else
            ", all before the first timing (no compile runs beside a timed chunk)")
@@ -234,7 +253,7 @@ def main(argv=None):
         table,
         "",
     ])
-    bu.write_section(args.doc, "train", body, title="Performance")
+    bu.write_section(args.doc, args.section, body, title="Performance")
     print(body, flush=True)
     if args.json:
         with open(args.json, "w") as f:

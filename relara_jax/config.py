@@ -27,6 +27,7 @@ CHOICES = {
     "policy_agent.entropy": ("autotune", "off"),
     "shaping": ("per_sample", "batch_mean"),
     "matmul_precision": ("default", "tensorfloat32", "bfloat16", "float32", "highest"),
+    "compute_dtype": ("float32", "bfloat16"),
 }
 
 
@@ -150,6 +151,12 @@ class TrainConfig:
     # Precision of float32 matrix products inside the compiled chunk (jax.default_matmul_precision):
     # "default" lets XLA choose; "tensorfloat32" / "bfloat16" trade accuracy for speed on GPUs.
     matmul_precision: str = "default"
+    # dtype of the SAC agents' hidden layers (activations and their gradients); parameters,
+    # optimiser state, output layers, losses and targets stay float32. "bfloat16" halves the
+    # activations' memory traffic, which the 32-run trace points to (docs/performance.md).
+    # Experimental: its GPU speed is not measured yet, and on the CPU learning test's budget it
+    # solved mountain_car in 1 of 3 seeds where float32 solves 2 of 3.
+    compute_dtype: str = "float32"
     # Runs that differ in the settings of VARIANT_KEYS, all in one program: each variant is a
     # tuple of (dotted key, value) over the rest of the config, and runs = seeds x variants.
     # Empty: the variants are the betas (one run per seed x β).
@@ -361,6 +368,7 @@ class TrainConfig:
             "policy_agent.entropy": self.policy_agent.entropy,
             "shaping": self.shaping,
             "matmul_precision": self.matmul_precision,
+            "compute_dtype": self.compute_dtype,
         }
         for key, value in values.items():
             if value not in CHOICES[key]:
@@ -422,6 +430,8 @@ class TrainConfig:
             raise ConfigError(f"unknown algo {self.algo!r}; valid choices: {', '.join(ALGOS)}")
         if self.algo not in ("relara", "sac") and self.betas != (0.2,):
             raise ConfigError(f"beta is ReLara's setting; algo={self.algo} sweeps {self.sweep_name}=[...] instead")
+        if self.algo not in ("relara", "sac") and self.compute_dtype != "float32":
+            raise ConfigError(f"compute_dtype is a ReLara/SAC setting; algo={self.algo} computes in float32")
         t, p, r = self.td3, self.ppo, self.rnd
 
         def check(key, value, ok, what):

@@ -5,6 +5,11 @@
   then `Linear(256, 128)` with ReLU, then the heads. No activation after the first Linear.
 The log-std head is squashed to [-5, 2]: `log_std = -5 + 0.5·7·(tanh(raw) + 1)`.
 Twin critics are one `nn.vmap`-ed module, so both Q networks run as one batched matmul.
+
+`dtype` is the dtype of the trunks' computation (the `compute_dtype` setting). The parameters
+stay float32; with `bfloat16`, each trunk layer casts its input and kernel, so the hidden
+activations (and their gradients) are stored in bfloat16. The output layers (Q-value, mean,
+log-std) compute in float32, so every loss, log-probability and target is float32.
 """
 
 from __future__ import annotations
@@ -33,32 +38,35 @@ class TorchDense(nn.Module):
     """`nn.Linear` as PyTorch initialises it: weight and bias ~ U(±1/sqrt(fan_in))."""
 
     features: int
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", _torch_uniform(fan_in), (fan_in, self.features))
         bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
-        return x @ kernel + bias
+        return x.astype(self.dtype) @ kernel.astype(self.dtype) + bias.astype(self.dtype)
 
 
 class MLPTrunk(nn.Module):
     hidden: Sequence[int] = (256, 256)
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         for width in self.hidden:
-            x = nn.relu(TorchDense(width)(x))
+            x = nn.relu(TorchDense(width, self.dtype)(x))
         return x
 
 
 class ResidualBlock(nn.Module):
     width: int = 256
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        hidden = nn.relu(TorchDense(self.width, name="fc1")(x))
-        return nn.relu(TorchDense(self.width, name="fc2")(hidden) + x)
+        hidden = nn.relu(TorchDense(self.width, self.dtype, name="fc1")(x))
+        return nn.relu(TorchDense(self.width, self.dtype, name="fc2")(hidden) + x.astype(self.dtype))
 
 
 class ResidualTrunk(nn.Module):
@@ -67,13 +75,14 @@ class ResidualTrunk(nn.Module):
     width: int = 256
     blocks: int = 3
     out: int = 128
+    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        x = TorchDense(self.width)(x)
+        x = TorchDense(self.width, self.dtype)(x)
         for _ in range(self.blocks):
-            x = ResidualBlock(self.width)(x)
-        return nn.relu(TorchDense(self.out)(x))
+            x = ResidualBlock(self.width, self.dtype)(x)
+        return nn.relu(TorchDense(self.out, self.dtype)(x))
 
 
 class GaussianActor(nn.Module):
@@ -85,7 +94,7 @@ class GaussianActor(nn.Module):
     @nn.compact
     def __call__(self, obs):
         h = self.trunk(obs)
-        mean = TorchDense(self.action_size, name="mean")(h)
+        mean = TorchDense(self.action_size, name="mean")(h)  # the heads compute in float32
         raw_log_std = TorchDense(self.action_size, name="log_std")(h)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw_log_std) + 1.0)
         return mean, log_std
@@ -96,6 +105,7 @@ class QNetwork(nn.Module):
 
     @nn.compact
     def __call__(self, obs, action):
+        # the output layer computes in float32: a bfloat16 Q-value near 80 resolves only 0.5
         return TorchDense(1)(self.trunk(jnp.concatenate([obs, action], axis=-1)))[..., 0]
 
 
@@ -175,23 +185,27 @@ class AgentNetworks:
         return self.head.mode(self.actor.apply(actor_params, obs)[0])
 
 
-def policy_agent_networks(obs_size: int, low, high, hidden: Sequence[int] = (256, 256)) -> AgentNetworks:
+def policy_agent_networks(
+    obs_size: int, low, high, hidden: Sequence[int] = (256, 256), dtype: jnp.dtype = jnp.float32
+) -> AgentNetworks:
     low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
     hidden = tuple(hidden)
     return AgentNetworks(
-        actor=GaussianActor(MLPTrunk(hidden), int(low.shape[0])),
-        critic=TwinQ(lambda: MLPTrunk(hidden)),
+        actor=GaussianActor(MLPTrunk(hidden, dtype), int(low.shape[0])),
+        critic=TwinQ(lambda: MLPTrunk(hidden, dtype)),
         head=TanhGaussian(low, high),
         obs_size=obs_size,
     )
 
 
-def reward_agent_networks(obs_size: int, reward_scale: float = 1.0, width: int = 256, blocks: int = 3) -> AgentNetworks:
+def reward_agent_networks(
+    obs_size: int, reward_scale: float = 1.0, width: int = 256, blocks: int = 3, dtype: jnp.dtype = jnp.float32
+) -> AgentNetworks:
     """The reward agent proposes one suggested reward in [-reward_scale, reward_scale]."""
     low, high = np.full((1,), -reward_scale, np.float32), np.full((1,), reward_scale, np.float32)
     return AgentNetworks(
-        actor=GaussianActor(ResidualTrunk(width, blocks), 1),
-        critic=TwinQ(lambda: ResidualTrunk(width, blocks)),
+        actor=GaussianActor(ResidualTrunk(width, blocks, dtype=dtype), 1),
+        critic=TwinQ(lambda: ResidualTrunk(width, blocks, dtype=dtype)),
         head=TanhGaussian(low, high),
         obs_size=obs_size,
     )

@@ -227,11 +227,12 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     use_reward_agent = c.reward_agent.enabled
     use_action = c.reward_agent.input == "sa"
 
-    policy = policy_agent_networks(obs_size, low, high, c.policy_agent.hidden)
+    dtype = jnp.dtype(c.compute_dtype)
+    policy = policy_agent_networks(obs_size, low, high, c.policy_agent.hidden, dtype)
     reward = (
         reward_agent_networks(
             obs_size + (action_size if use_action else 0), c.reward_agent.reward_scale, c.reward_agent.width,
-            c.reward_agent.blocks,
+            c.reward_agent.blocks, dtype,
         )
         if use_reward_agent
         else None

@@ -53,3 +53,38 @@ def test_initialisation_follows_pytorch_linear_default():
         leaf = np.asarray(leaf)
         assert np.max(np.abs(leaf)) <= bound and np.max(np.abs(leaf)) > 0.9 * bound
     assert np.std(np.asarray(first["bias"])) > 0  # biases are not zero-initialised, as in torch
+
+
+def _jaxpr_dtypes(fn, *args):
+    """The dtypes of every intermediate value of `fn(*args)`, from its jaxpr."""
+    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+    return {str(v.aval.dtype) for eqn in jaxpr.eqns for v in eqn.outvars}
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs_and_tracks_float32():
+    obs, action = jax.random.normal(jax.random.PRNGKey(6), (32, 37)), jnp.zeros((32, 1))
+    f32, b16 = reward_agent_networks(37), reward_agent_networks(37, dtype=jnp.bfloat16)
+    actor, critic = f32.init(jax.random.PRNGKey(7))
+    actor_b, critic_b = b16.init(jax.random.PRNGKey(7))
+    # the same float32 parameters, whatever the compute dtype
+    assert jax.tree.all(jax.tree.map(lambda a, b: a.dtype == b.dtype == jnp.float32 and bool(jnp.all(a == b)),
+                                     (actor, critic), (actor_b, critic_b)))
+    q32, q16 = f32.critic.apply(critic, obs, action), b16.critic.apply(critic, obs, action)
+    (mean32, log_std32), (mean16, log_std16) = f32.actor.apply(actor, obs), b16.actor.apply(actor, obs)
+    for a, b in ((q32, q16), (mean32, mean16), (log_std32, log_std16)):
+        assert b.dtype == jnp.float32  # outputs are cast back before any loss
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0.05, atol=0.02)  # bfloat16 has 8 bits
+        assert not np.array_equal(np.asarray(a), np.asarray(b))  # but the computation did change dtype
+    # the activations themselves are bfloat16 (what saves memory traffic), the float32 graph has none
+    assert "bfloat16" in _jaxpr_dtypes(lambda p: b16.critic.apply(p, obs, action), critic)
+    assert "bfloat16" not in _jaxpr_dtypes(lambda p: f32.critic.apply(p, obs, action), critic)
+    grads = jax.grad(lambda p: jnp.sum(b16.critic.apply(p, obs, action)))(critic)
+    assert jax.tree.all(jax.tree.map(lambda g: g.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g))), grads))
+
+
+def test_policy_agent_bfloat16_outputs_are_float32():
+    nets = policy_agent_networks(29, -np.ones(8), np.ones(8), dtype=jnp.bfloat16)
+    actor, critic = nets.init(jax.random.PRNGKey(8))
+    action, log_prob = nets.sample(actor, jnp.ones((4, 29)), jax.random.PRNGKey(9))
+    assert action.dtype == log_prob.dtype == jnp.float32
+    assert nets.critic.apply(critic, jnp.ones((4, 29)), action).dtype == jnp.float32

@@ -120,6 +120,26 @@ def test_reward_agent_off_compiles_no_reward_agent(sac, beta_zero):
     assert jaxpr_sac.count("dot_general") < jaxpr_b0.count("dot_general") / 2
 
 
+def test_bfloat16_compute_trains_float32_state(beta_zero):
+    """compute_dtype=bfloat16 changes the activations only: the chunk's matmuls run in bfloat16,
+    the state stays float32 and finite, and the losses stay near float32's."""
+    config = tiny(beta=0.0, compute_dtype="bfloat16")
+    trainer, state, summary = train_chunks(config)
+    start = trainer.init(*run_keys(config))
+    trainer_f32, state_f32, summary_f32 = beta_zero
+    for agent in ("policy_agent", "reward_agent"):
+        ours = getattr(state.runs, agent)
+        floats = [x for x in leaves(ours) if np.issubdtype(x.dtype, np.floating)]
+        assert floats and all(x.dtype == np.float32 and np.all(np.isfinite(x)) for x in floats)
+        assert max_diff(ours.critic_params, getattr(start.runs, agent).critic_params) > 0  # it trained
+    losses = {k: (float(np.mean(summary[k])), float(np.mean(summary_f32[k]))) for k in summary if k.endswith("loss")}
+    for name, (b16, f32) in losses.items():  # measured: within 2% on this config
+        assert abs(b16 - f32) <= 0.1 * abs(f32), f"{name}: bfloat16 {b16} vs float32 {f32}"
+    assert any(b16 != f32 for b16, f32 in losses.values())  # the computation did change
+    assert "bf16" in str(jax.make_jaxpr(trainer.chunk)(state))
+    assert "bf16" not in str(jax.make_jaxpr(trainer_f32.chunk)(state_f32))
+
+
 # -- the retrace guard ---------------------------------------------------------------------------
 def test_second_chunk_does_not_trace_again():
     config = tiny()

@@ -19,6 +19,7 @@ bootstrap_truncation: true  # false: treat time limits as terminal (the authors'
 variants: []              # runs that differ in beta, shaping, bootstrap_truncation, reward_agent.active or the
                           # agents' alpha_lr, in one program: variants=[{},{shaping:batch_mean},{beta:0.4}] (x seeds)
 matmul_precision: default   # default | tensorfloat32 | bfloat16 | float32: matmul precision in the compiled chunk
+compute_dtype: float32      # float32 | bfloat16: dtype of the SAC agents' hidden activations (experimental, see docs/performance.md)
 out_dir: runs             # each run writes runs/<run_name>/
 run_name: null            # default: <env>-<date>-<time>
 tensorboard: true
