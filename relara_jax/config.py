@@ -155,7 +155,7 @@ class TrainConfig:
     # optimiser state, output layers, losses and targets stay float32. "bfloat16" halves the
     # activations' memory traffic, which the 32-run trace points to (docs/performance.md).
     # Experimental: its GPU speed is not measured yet, and on the CPU learning test's budget it
-    # solved mountain_car in 1 of 3 seeds where float32 solves 2 of 3.
+    # solved mountain_car in 1 of 6 seeds where float32 solves 4 of 6.
     compute_dtype: str = "float32"
     # Runs that differ in the settings of VARIANT_KEYS, all in one program: each variant is a
     # tuple of (dotted key, value) over the rest of the config, and runs = seeds x variants.
