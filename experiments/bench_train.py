@@ -150,10 +150,14 @@ def main(argv=None):
         for runs in sorted({1, max(run_counts)}):
             plan_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
-    # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype
+    # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype,
+    # each reported against the float32 program of the same runs (runs, dtype, label, baseline's label)
+    dtype_pairs = []
     for dtype in [d for d in args.dtypes.split(",") if d]:
         for runs in sorted({1, max(run_counts)}):
-            plan_trainer(f"parallel, {runs} runs, compute_dtype={dtype}", config_for("parallel", runs, compute_dtype=dtype))
+            label = f"parallel, {runs} runs, compute_dtype={dtype}"
+            plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
+            dtype_pairs.append((runs, dtype, label, "parallel, 1 run" if runs == 1 else f"parallel, {runs} runs"))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in [int(r) for r in args.paper_runs.split(",") if r]:
@@ -219,15 +223,13 @@ def main(argv=None):
                       if one and "aggregate_steps_per_s" in e)
     by_label = {e["label"]: e for e in results["configs"] if "aggregate_steps_per_s" in e}
     dtype_lines = []
-    for dtype in [d for d in args.dtypes.split(",") if d]:
-        for runs in sorted({1, max(run_counts)}):
-            e = by_label.get(f"parallel, {runs} runs, compute_dtype={dtype}")
-            base = by_label.get("parallel, 1 run" if runs == 1 else f"parallel, {runs} runs")
-            if e and base and one:
-                dtype_lines.append(
-                    f"{runs} run(s) with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env "
-                    f"steps/s, {e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
-                    f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
+    for runs, dtype, label, base_label in dtype_pairs:
+        e, base = by_label.get(label), by_label.get(base_label)
+        if e and base and one:
+            dtype_lines.append(
+                f"{runs} run(s) with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
+                f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
+                f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
     body = "\n".join([
         "## Trainer speed (experiments/bench_train.py)",
         "",
