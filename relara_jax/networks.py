@@ -109,6 +109,20 @@ class QNetwork(nn.Module):
         return TorchDense(1)(self.trunk(jnp.concatenate([obs, action], axis=-1)))[..., 0]
 
 
+# The lifted class is made once, at import. `nn.vmap` of a class makes a new subclass per call,
+# and flax's dataclass transform edits the base class's `__dataclass_fields__` while it does so,
+# so two threads tracing critics at once (the compile-ahead pools of the benchmarks and studies)
+# could fail with `KeyError: 'parent'` or "dictionary changed size during iteration".
+_VmappedQNetwork = nn.vmap(
+    QNetwork,
+    variable_axes={"params": 0},
+    split_rngs={"params": True},
+    in_axes=None,
+    out_axes=0,
+    axis_size=2,
+)
+
+
 class TwinQ(nn.Module):
     """Two independent Q networks; returns Q-values of shape (2, batch)."""
 
@@ -116,15 +130,7 @@ class TwinQ(nn.Module):
 
     @nn.compact
     def __call__(self, obs, action):
-        twin = nn.vmap(
-            QNetwork,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=2,
-        )
-        return twin(self.trunk_factory())(obs, action)
+        return _VmappedQNetwork(self.trunk_factory())(obs, action)
 
 
 @dataclasses.dataclass(frozen=True)

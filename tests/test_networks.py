@@ -8,7 +8,10 @@ from relara_jax.networks import ResidualBlock, policy_agent_networks, reward_age
 
 
 def shapes(params):
-    return {"/".join(str(getattr(k, "key", k)) for k in path): tuple(x.shape) for path, x in jax.tree_util.tree_leaves_with_path(params)}
+    return {
+        "/".join(str(getattr(k, "key", k)) for k in path): tuple(x.shape)
+        for path, x in jax.tree_util.tree_leaves_with_path(params)
+    }
 
 
 def test_policy_agent_is_a_256_256_mlp_with_twin_critics():
@@ -67,8 +70,13 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs_and_tracks_float32():
     actor, critic = f32.init(jax.random.PRNGKey(7))
     actor_b, critic_b = b16.init(jax.random.PRNGKey(7))
     # the same float32 parameters, whatever the compute dtype
-    assert jax.tree.all(jax.tree.map(lambda a, b: a.dtype == b.dtype == jnp.float32 and bool(jnp.all(a == b)),
-                                     (actor, critic), (actor_b, critic_b)))
+    assert jax.tree.all(
+        jax.tree.map(
+            lambda a, b: a.dtype == b.dtype == jnp.float32 and bool(jnp.all(a == b)),
+            (actor, critic),
+            (actor_b, critic_b),
+        )
+    )
     q32, q16 = f32.critic.apply(critic, obs, action), b16.critic.apply(critic, obs, action)
     (mean32, log_std32), (mean16, log_std16) = f32.actor.apply(actor, obs), b16.actor.apply(actor, obs)
     for a, b in ((q32, q16), (mean32, mean16), (log_std32, log_std16)):
@@ -88,3 +96,23 @@ def test_policy_agent_bfloat16_outputs_are_float32():
     action, log_prob = nets.sample(actor, jnp.ones((4, 29)), jax.random.PRNGKey(9))
     assert action.dtype == log_prob.dtype == jnp.float32
     assert nets.critic.apply(critic, jnp.ones((4, 29)), action).dtype == jnp.float32
+
+
+def test_critics_trace_without_making_module_classes_so_threads_can_trace_at_once():
+    # `nn.vmap` of a class makes a subclass, and flax edits the base class's dataclass fields while
+    # it does; made per trace, two compile threads raced on them (KeyError: 'parent').
+    from concurrent.futures import ThreadPoolExecutor
+
+    from relara_jax.networks import QNetwork
+
+    nets = reward_agent_networks(6)
+    nets.init(jax.random.PRNGKey(0))
+    classes = len(QNetwork.__subclasses__())
+
+    def trace(seed):
+        jax.eval_shape(nets.init, jax.random.PRNGKey(seed))
+        return seed
+
+    with ThreadPoolExecutor(8) as pool:
+        assert sorted(pool.map(trace, range(32))) == list(range(32))
+    assert len(QNetwork.__subclasses__()) == classes
