@@ -107,7 +107,7 @@ def test_critics_trace_without_making_module_classes_so_threads_can_trace_at_onc
 
     nets = reward_agent_networks(6)
     nets.init(jax.random.PRNGKey(0))
-    classes = len(QNetwork.__subclasses__())
+    classes = set(QNetwork.__subclasses__())  # strong references: none of these can be collected
 
     def trace(seed):
         jax.eval_shape(nets.init, jax.random.PRNGKey(seed))
@@ -115,4 +115,4 @@ def test_critics_trace_without_making_module_classes_so_threads_can_trace_at_onc
 
     with ThreadPoolExecutor(8) as pool:
         assert sorted(pool.map(trace, range(32))) == list(range(32))
-    assert len(QNetwork.__subclasses__()) == classes
+    assert set(QNetwork.__subclasses__()) <= classes  # no class made while tracing
