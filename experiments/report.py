@@ -325,6 +325,36 @@ def plot_curves(path, title, series):
     _save(plt, fig, path)
 
 
+def plot_presets(path, title, series):
+    """Mean ± s.e. of the return against env steps (left) and against train wall clock (right),
+    both on log scales, one line per preset. A chunk ends at the same wall time for every run of a
+    program (they train vmapped), so a chunk's wall time is the mean over its rows. Chunks in which
+    no episode ended have no return and leave gaps."""
+    plt = _pyplot()
+    fig, (by_steps, by_wall) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
+    for label, rows in series:
+        x, m, se = curve(rows)
+        wall = {s: _mean([r["wall_time"] for r in rows if r["env_steps"] == s]) for s in x}
+        if not _finite(m):
+            label += " (no episode ended)"
+        lo = [a - b for a, b in zip(m, se, strict=True)]
+        hi = [a + b for a, b in zip(m, se, strict=True)]
+        for ax, xs in ((by_steps, x), (by_wall, [wall[s] for s in x])):
+            (line,) = ax.plot(xs, m, label=label if ax is by_steps else None, marker="o", markersize=2)
+            ax.fill_between(xs, lo, hi, alpha=0.25, color=line.get_color())
+    by_steps.set_xlabel("env steps per run (log scale)")
+    by_wall.set_xlabel("train wall clock, s (log scale; compare one card)")
+    for ax in (by_steps, by_wall):
+        ax.set_xscale("log")
+        ax.set_ylabel("episodic return")
+    fig.suptitle(title)
+    fig.legend(loc="lower center", ncol=1, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.05 + 0.05 * len(series), 1, 1))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 # -- sections --------------------------------------------------------------------------------------
 
 
@@ -526,7 +556,30 @@ def presets_wall_clock(data):
             bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
 
 
-def section_presets(results, data, _doc_dir):
+def presets_plots(data, doc_dir):
+    """One PNG per task with presets data: both presets, and Table 1's 1M-step parallel runs."""
+    presets, table1 = data.get("presets", {}), data.get("table1", {})
+    lines = []
+    for task in TASKS:
+        series = [(f"preset={v}, {int(max(r['env_steps'] for r in presets[(task, v)])):,} steps, "
+                   f"{presets[(task, v)][0].get('card', '')}", presets[(task, v)])
+                  for v in ("paper", "parallel") if (task, v) in presets]
+        if not series:
+            continue
+        if (task, "relara") in table1:
+            rows = table1[(task, "relara")]
+            series.append((f"preset=parallel, Table 1, {int(max(r['env_steps'] for r in rows)):,} steps, "
+                           f"{rows[0].get('card', '')}", rows))
+        png = f"presets_{task}.png"
+        plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: presets", series)
+        lines.append(f"![{task} presets](plots/{png})")
+    if lines:
+        lines = ["Learning curves (mean ± s.e. across seeds) against env steps and against train wall clock:", "",
+                 *lines, ""]
+    return lines
+
+
+def section_presets(results, data, doc_dir):
     return _comparison(results, data, "presets", "Presets: parallel vs paper at equal env steps and at equal wall clock",
                        {"parallel": "preset=parallel", "paper": "preset=paper"},
                        "The same env steps per run with the default massively parallel preset and the paper's "
@@ -534,7 +587,7 @@ def section_presets(results, data, _doc_dir):
                        "are chosen so that both train the same env steps). The wall clock is training time from "
                        "the first chunk's start and excludes compilation; the parallel preset's 1M-step figures "
                        "come from Table 1's ReLara runs (the same preset and β, trained longer).",
-                       extra=presets_wall_clock(data))
+                       extra=presets_wall_clock(data) + presets_plots(data, doc_dir))
 
 
 def final_value(rows, key):

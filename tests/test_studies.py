@@ -219,6 +219,10 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     assert "T2 = the parallel preset's train wall time, 20.0 s" in clock
     # the equal-env-steps table is still there, above it
     assert "| `mountain_car` | preset=paper | 8192 | 3.50 ± 0.50" in section
+    # and the curves of both presets and of Table 1's runs, against env steps and wall clock
+    assert "![mountain_car presets](plots/presets_mountain_car.png)" in section
+    png = tmp_path / "plots" / "presets_mountain_car.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
 
     paper_rows = report.load(str(out))["presets"][("mountain_car", "paper")]
     assert report.at_wall_clock("mountain_car", paper_rows, 9.9) == ("no chunk finished by 9.9 s", "–")
@@ -231,6 +235,7 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     text = doc.read_text()
     section = text[text.index("<!-- BEGIN results-presets -->"):text.index("<!-- END results-presets -->")]
     assert "### At equal wall clock" in section and "| not yet run | not yet run |" in section
+    assert "presets_mountain_car.png" not in section
 
 
 def test_a_program_whose_estimated_training_does_not_fit_the_time_limit_is_not_started(tmp_path, capsys):
