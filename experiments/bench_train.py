@@ -133,18 +133,22 @@ def main(argv=None):
                 "steps_per_s": num_envs * steps / timing.median_s}
 
     # The plan, in timing order. Every program is compiled ahead in `--compile-workers` threads.
+    def parallel_label(runs):
+        """The label of the float32 default-preset program of `runs` vmapped runs."""
+        return "parallel, 1 run" if runs == 1 else f"parallel, {runs} runs"
+
     # 1. THE DEFAULT PRESET: one run, collection alone, SAC alone (physics alone is timed below)
     default = config_for("parallel", 1)
     results["default"] = {"num_envs": default.num_envs, "grad_steps": default.grad_steps,
                           "batch": default.policy_agent.batch_size}
-    plan_trainer("parallel, 1 run", default)
+    plan_trainer(parallel_label(1), default)
     plan_trainer("parallel, 1 run, collection only (no updates)",
                  config_for("parallel", 1, **{"policy_agent.burn_in": 10**9, "reward_agent.burn_in": 10**9}))
     plan_trainer("parallel, 1 run, reward_agent=off (SAC)", config_for("parallel", 1, reward_agent="off"))
     # 2. VMAPPED RUNS of the default preset
     run_counts = [int(r) for r in args.runs.split(",")]
     for runs in [r for r in run_counts if r != 1]:
-        plan_trainer(f"parallel, {runs} runs", config_for("parallel", runs))
+        plan_trainer(parallel_label(runs), config_for("parallel", runs))
     # 2b. MATMUL PRECISION: the same programs with other float32 matmul precisions
     for precision in [p for p in args.precisions.split(",") if p]:
         for runs in sorted({1, max(run_counts)}):
@@ -157,7 +161,7 @@ def main(argv=None):
         for runs in sorted({1, max(run_counts)}):
             label = f"parallel, {runs} runs, compute_dtype={dtype}"
             plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
-            dtype_pairs.append((runs, dtype, label, "parallel, 1 run" if runs == 1 else f"parallel, {runs} runs"))
+            dtype_pairs.append((runs, dtype, label, parallel_label(runs)))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in [int(r) for r in args.paper_runs.split(",") if r]:

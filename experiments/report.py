@@ -299,17 +299,22 @@ def _pyplot():
     return plt
 
 
-def _draw_curve(ax, rows, label=None, marker=None):
-    """Mean ± s.e. of the episodic return across seeds, over env steps."""
+def _draw_curve(ax, rows, label=None, marker=None, markersize=3, wall_clock=False):
+    """Mean ± s.e. of the episodic return across seeds, over env steps, or with `wall_clock` over
+    train seconds: a chunk ends at the same wall time for every run of a program (they train
+    vmapped), so a chunk's wall time is the mean over its rows."""
     x, m, se = curve(rows)
-    ax.plot(x, m, label=label, marker=marker, markersize=3)
-    ax.fill_between(x, [a - b for a, b in zip(m, se, strict=True)], [a + b for a, b in zip(m, se, strict=True)], alpha=0.25)
-    ax.set_xlabel("env steps per run")
+    if wall_clock:
+        x = [_mean([r["wall_time"] for r in rows if r["env_steps"] == s]) for s in x]
+    (line,) = ax.plot(x, m, label=label, marker=marker, markersize=markersize)
+    ax.fill_between(x, [a - b for a, b in zip(m, se, strict=True)], [a + b for a, b in zip(m, se, strict=True)],
+                    alpha=0.25, facecolor=line.get_color())
+    ax.set_xlabel("train wall clock, s" if wall_clock else "env steps per run")
     ax.set_ylabel("episodic return")
 
 
-def _save(plt, fig, path):
-    fig.tight_layout()
+def _save(plt, fig, path, rect=(0, 0, 1, 1)):
+    fig.tight_layout(rect=rect)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
@@ -327,32 +332,22 @@ def plot_curves(path, title, series):
 
 def plot_presets(path, title, series):
     """Mean ± s.e. of the return against env steps (left) and against train wall clock (right),
-    both on log scales, one line per preset. A chunk ends at the same wall time for every run of a
-    program (they train vmapped), so a chunk's wall time is the mean over its rows. Chunks in which
-    no episode ended have no return and leave gaps."""
+    both on log scales, one line per preset. Chunks in which no episode ended have no return and
+    leave gaps."""
     plt = _pyplot()
     fig, (by_steps, by_wall) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
     for label, rows in series:
-        x, m, se = curve(rows)
-        wall = {s: _mean([r["wall_time"] for r in rows if r["env_steps"] == s]) for s in x}
-        if not _finite(m):
+        if not _finite([r["episode_return_mean"] for r in rows]):
             label += " (no episode ended)"
-        lo = [a - b for a, b in zip(m, se, strict=True)]
-        hi = [a + b for a, b in zip(m, se, strict=True)]
-        for ax, xs in ((by_steps, x), (by_wall, [wall[s] for s in x])):
-            (line,) = ax.plot(xs, m, label=label if ax is by_steps else None, marker="o", markersize=2)
-            ax.fill_between(xs, lo, hi, alpha=0.25, color=line.get_color())
+        _draw_curve(by_steps, rows, label, marker="o", markersize=2)
+        _draw_curve(by_wall, rows, marker="o", markersize=2, wall_clock=True)
     by_steps.set_xlabel("env steps per run (log scale)")
     by_wall.set_xlabel("train wall clock, s (log scale; compare one card)")
     for ax in (by_steps, by_wall):
         ax.set_xscale("log")
-        ax.set_ylabel("episodic return")
     fig.suptitle(title)
     fig.legend(loc="lower center", ncol=1, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.05 + 0.05 * len(series), 1, 1))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path, rect=(0, 0.05 + 0.05 * len(series), 1, 1))
 
 
 # -- sections --------------------------------------------------------------------------------------
