@@ -159,7 +159,7 @@ def main(argv=None):
     dtype_pairs = []
     for dtype in [d for d in args.dtypes.split(",") if d]:
         for runs in sorted({1, max(run_counts)}):
-            label = f"parallel, {runs} runs, compute_dtype={dtype}"
+            label = f"{parallel_label(runs)}, compute_dtype={dtype}"
             plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
             dtype_pairs.append((runs, dtype, label, parallel_label(runs)))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
@@ -231,7 +231,7 @@ def main(argv=None):
         e, base = by_label.get(label), by_label.get(base_label)
         if e and base and one:
             dtype_lines.append(
-                f"{runs} run(s) with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
+                f"{runs} {'run' if runs == 1 else 'runs'} with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
                 f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
                 f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
     body = "\n".join([

@@ -1,0 +1,29 @@
+"""experiments/bench_train.py end to end at tiny sizes on CPU: the baselines, the compute-dtype rows
+and the section it writes, without touching the rest of the page."""
+
+import json
+
+import pytest
+from _experiments import load
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_dtype_rows_next_to_their_float32_baselines(tmp_path):
+    bt = load("bench_train")
+    doc = tmp_path / "performance.md"
+    doc.write_text("# Performance\n\nhand-written text\n\n<!-- BEGIN physics -->\nkept\n<!-- END physics -->\n")
+    out = tmp_path / "bench.json"
+    assert bt.main(["--quick", "--env", "mountain_car", "--runs", "1,2", "--paper-runs", "", "--grid", "",
+                    "--precisions", "", "--dtypes", "bfloat16", "--section", "train-dtype", "--repeats", "1",
+                    "--compile-workers", "2", "--doc", str(doc), "--json", str(out)]) in (0, None)
+    text = doc.read_text()
+    assert "hand-written text" in text and "<!-- BEGIN physics -->\nkept\n<!-- END physics -->" in text
+    assert "<!-- BEGIN train-dtype -->" in text and "<!-- END train-dtype -->" in text
+    labels = {c["label"]: c for c in json.loads(out.read_text())["configs"]}
+    for label in ["parallel, 1 run", "parallel, 2 runs", "parallel, 1 run, compute_dtype=bfloat16",
+                  "parallel, 2 runs, compute_dtype=bfloat16"]:
+        assert labels[label]["aggregate_steps_per_s"] > 0, label
+        assert f"| {label} |" in text
+    assert labels["parallel, 2 runs, compute_dtype=bfloat16"]["compute_dtype"] == "bfloat16"
+    assert labels["parallel, 2 runs"]["compute_dtype"] == "float32" and labels["parallel, 2 runs"]["runs"] == 2
+    assert "1 run with compute_dtype=bfloat16" in text and "2 runs with compute_dtype=bfloat16" in text
