@@ -554,17 +554,17 @@ def presets_wall_clock(data):
 def presets_plots(data, doc_dir):
     """One PNG per task with presets data: both presets, and Table 1's 1M-step parallel runs."""
     presets, table1 = data.get("presets", {}), data.get("table1", {})
+
+    def series_of(name, rows):
+        return f"{name}, {int(max(r['env_steps'] for r in rows)):,} steps, {rows[0].get('card', '')}", rows
+
     lines = []
     for task in TASKS:
-        series = [(f"preset={v}, {int(max(r['env_steps'] for r in presets[(task, v)])):,} steps, "
-                   f"{presets[(task, v)][0].get('card', '')}", presets[(task, v)])
-                  for v in ("paper", "parallel") if (task, v) in presets]
+        series = [series_of(f"preset={v}", presets[(task, v)]) for v in ("paper", "parallel") if (task, v) in presets]
         if not series:
             continue
         if (task, "relara") in table1:
-            rows = table1[(task, "relara")]
-            series.append((f"preset=parallel, Table 1, {int(max(r['env_steps'] for r in rows)):,} steps, "
-                           f"{rows[0].get('card', '')}", rows))
+            series.append(series_of("preset=parallel, Table 1", table1[(task, "relara")]))
         png = f"presets_{task}.png"
         plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: presets", series)
         lines.append(f"![{task} presets](plots/{png})")
