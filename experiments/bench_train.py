@@ -133,9 +133,12 @@ def main(argv=None):
                 "steps_per_s": num_envs * steps / timing.median_s}
 
     # The plan, in timing order. Every program is compiled ahead in `--compile-workers` threads.
+    def n_runs(runs):
+        return "1 run" if runs == 1 else f"{runs} runs"
+
     def parallel_label(runs):
         """The label of the float32 default-preset program of `runs` vmapped runs."""
-        return "parallel, 1 run" if runs == 1 else f"parallel, {runs} runs"
+        return f"parallel, {n_runs(runs)}"
 
     # 1. THE DEFAULT PRESET: one run, collection alone, SAC alone (physics alone is timed below)
     default = config_for("parallel", 1)
@@ -231,7 +234,7 @@ def main(argv=None):
         e, base = by_label.get(label), by_label.get(base_label)
         if e and base and one:
             dtype_lines.append(
-                f"{runs} {'run' if runs == 1 else 'runs'} with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
+                f"{n_runs(runs)} with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
                 f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
                 f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
     body = "\n".join([
