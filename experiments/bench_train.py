@@ -1,5 +1,7 @@
 """Trainer speed on one GPU: the default preset, its physics/learning split, compile time,
-vmapped runs, `preset=paper`, and the grid that chose the default preset.
+vmapped runs, `preset=paper`, and the grid that chose the default preset (each grid point at
+the `--grid-runs` vmapped run counts, so a candidate preset's one-run speed and its scaling come
+from the same run).
 
     python experiments/bench_train.py --json $OUT/bench_train.json
 
@@ -24,6 +26,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _bench_util as bu  # noqa: E402
 
+DEFAULT_GRID = "512:8:512,1024:8:1024,1024:16:1024,2048:16:1024,2048:32:1024,4096:32:2048"
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -31,8 +35,11 @@ def parse_args(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--runs", default="1,8,32", help="vmapped run counts for the default preset")
     p.add_argument("--paper-runs", default="1,32", help="vmapped run counts for preset=paper")
-    p.add_argument("--grid", default="512:8:512,1024:8:1024,1024:16:1024,2048:16:1024,2048:32:1024,4096:32:2048",
-                   help="num_envs:grad_steps:batch candidates for the default preset")
+    p.add_argument("--grid", default=None,
+                   help=f"num_envs:grad_steps:batch candidates for the default preset (default {DEFAULT_GRID}; "
+                        "none with --quick unless given)")
+    p.add_argument("--grid-runs", default="1",
+                   help="vmapped run counts at which every grid point is timed (comma-separated, e.g. 1,32)")
     p.add_argument("--precisions", default="tensorfloat32", help="extra matmul precisions to time (comma-separated)")
     p.add_argument("--dtypes", default="", help="compute dtypes to time besides float32 (comma-separated: bfloat16)")
     p.add_argument("--section", default="train", help="the section of --doc to write (another name keeps the train section)")
@@ -65,7 +72,8 @@ def main(argv=None):
     def over_budget():
         return time.perf_counter() - start > args.time_budget
 
-    def config_for(preset, runs, **overrides):
+    def config_for(preset, runs, sizes=None, **overrides):
+        """The composed config; `sizes` (a grid point's) are applied after the tiny sizes of --quick."""
         items = [f"env={args.env}", f"preset={preset}", "progress=false", "tensorboard=false", f"seed={list(range(runs))}"]
         for key, value in overrides.items():
             items.append(f"{key}={value}")
@@ -73,6 +81,7 @@ def main(argv=None):
             items += ["num_envs=4", "grad_steps=2", "chunk_steps=40", "policy_agent.batch_size=16",
                       "reward_agent.batch_size=16", "policy_agent.buffer_size=400", "reward_agent.buffer_size=400",
                       "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
+        items += [f"{key}={value}" for key, value in (sizes or {}).items()]
         return compose(items)
 
     plan: list[tuple[str, object]] = []  # (label, config) in timing order, compiled ahead in threads
@@ -136,6 +145,10 @@ def main(argv=None):
     def n_runs(runs):
         return "1 run" if runs == 1 else f"{runs} runs"
 
+    def grid_label(point, runs):
+        """A grid point's label: `grid E:G:B` for one run (as earlier tables have it), else with its runs."""
+        return f"grid {point}" if runs == 1 else f"grid {point}, {n_runs(runs)}"
+
     def parallel_label(runs):
         """The label of the float32 default-preset program of `runs` vmapped runs."""
         return f"parallel, {n_runs(runs)}"
@@ -169,14 +182,16 @@ def main(argv=None):
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in [int(r) for r in args.paper_runs.split(",") if r]:
         plan_trainer(f"paper, {runs} runs", config_for("paper", runs, **paper_overrides))
-    # 4. THE GRID that chose the default preset
-    for item in [g for g in args.grid.split(",") if g] if not args.quick else []:
+    # 4. THE GRID that chose the default preset, each point at every --grid-runs count
+    grid_runs = [int(r) for r in args.grid_runs.split(",") if r]
+    grid = args.grid if args.grid is not None else ("" if args.quick else DEFAULT_GRID)
+    grid_points = [g for g in grid.split(",") if g]
+    for item in grid_points:
         num_envs, grad_steps, batch = (int(x) for x in item.split(":"))
-        plan_trainer(
-            f"grid {num_envs}:{grad_steps}:{batch}",
-            config_for("parallel", 1, num_envs=num_envs, grad_steps=grad_steps, chunk_steps=num_envs * 50,
-                       **{"policy_agent.batch_size": batch, "reward_agent.batch_size": batch}),
-        )
+        sizes = {"num_envs": num_envs, "grad_steps": grad_steps, "chunk_steps": num_envs * (4 if args.quick else 50),
+                 "policy_agent.batch_size": batch, "reward_agent.batch_size": batch}
+        for runs in grid_runs:
+            plan_trainer(grid_label(item, runs), config_for("parallel", runs, sizes=sizes))
 
     # Physics first, on a quiet machine; then every trainer compiles in the pool, and (unless
     # --overlap) the timing starts once all compiles are done, so no compile (host load, GPU
@@ -237,6 +252,14 @@ def main(argv=None):
                 f"{n_runs(runs)} with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
                 f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
                 f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
+    grid_lines = []
+    for point in grid_points:
+        base = by_label.get(grid_label(point, 1))
+        for runs in [r for r in grid_runs if r != 1]:
+            e = by_label.get(grid_label(point, runs))
+            if e and base:
+                grid_lines.append(f"grid {point}: {n_runs(runs)} {e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.1f}× "
+                                  f"one run of the same point ({bu.fmt_rate(base['aggregate_steps_per_s'])} env steps/s).")
     body = "\n".join([
         "## Trainer speed (experiments/bench_train.py)",
         "",
@@ -253,6 +276,8 @@ def main(argv=None):
         f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
         "",
         *([" ".join(dtype_lines), ""] if dtype_lines else []),
+        *(["Grid points, vmapped runs against one run of the same point: " + " ".join(grid_lines), ""]
+          if grid_lines else []),
         f"Compilation: {ahead.workers} programs compile at once in threads"
         + (", while earlier ones are timed (--overlap: the timings are perturbed)" if args.overlap else
            ", all before the first timing (no compile runs beside a timed chunk)")

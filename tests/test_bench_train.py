@@ -27,3 +27,24 @@ def test_quick_bench_writes_dtype_rows_next_to_their_float32_baselines(tmp_path)
     assert labels["parallel, 2 runs, compute_dtype=bfloat16"]["compute_dtype"] == "bfloat16"
     assert labels["parallel, 2 runs"]["compute_dtype"] == "float32" and labels["parallel, 2 runs"]["runs"] == 2
     assert "1 run with compute_dtype=bfloat16" in text and "2 runs with compute_dtype=bfloat16" in text
+
+
+@pytest.mark.slow
+def test_quick_bench_times_each_grid_point_at_every_grid_run_count(tmp_path):
+    bt = load("bench_train")
+    doc, out = tmp_path / "performance.md", tmp_path / "bench.json"
+    assert bt.main(["--quick", "--env", "mountain_car", "--runs", "1", "--paper-runs", "", "--precisions", "",
+                    "--grid", "8:3:32", "--grid-runs", "1,2", "--section", "train-grid", "--repeats", "1",
+                    "--compile-workers", "2", "--doc", str(doc), "--json", str(out)]) in (0, None)
+    labels = {c["label"]: c for c in json.loads(out.read_text())["configs"]}
+    one, two = labels["grid 8:3:32"], labels["grid 8:3:32, 2 runs"]
+    # The grid point's sizes win over --quick's tiny ones, at both run counts.
+    for entry, runs in ((one, 1), (two, 2)):
+        assert (entry["num_envs"], entry["grad_steps"], entry["batch"], entry["runs"]) == (8, 3, 32, runs)
+        assert entry["aggregate_steps_per_s"] > 0
+    # The default preset's rows keep --quick's sizes, so the grid's did not leak into them.
+    assert labels["parallel, 1 run"]["num_envs"] == 4
+    ratio = two["aggregate_steps_per_s"] / one["aggregate_steps_per_s"]
+    text = doc.read_text()
+    assert f"grid 8:3:32: 2 runs {ratio:.1f}× one run of the same point" in text
+    assert "| grid 8:3:32, 2 runs |" in text
