@@ -29,19 +29,28 @@ import _bench_util as bu  # noqa: E402
 DEFAULT_GRID = "512:8:512,1024:8:1024,1024:16:1024,2048:16:1024,2048:32:1024,4096:32:2048"
 
 
+def _names(text):
+    """A comma-separated argument as a list, empty items dropped ("" is the empty list)."""
+    return [x for x in text.split(",") if x]
+
+
+def _counts(text):
+    return [int(x) for x in _names(text)]
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ant_far")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--runs", default="1,8,32", help="vmapped run counts for the default preset")
-    p.add_argument("--paper-runs", default="1,32", help="vmapped run counts for preset=paper")
-    p.add_argument("--grid", default=None,
+    p.add_argument("--runs", type=_counts, default="1,8,32", help="vmapped run counts for the default preset")
+    p.add_argument("--paper-runs", type=_counts, default="1,32", help="vmapped run counts for preset=paper")
+    p.add_argument("--grid", type=_names, default=None,
                    help=f"num_envs:grad_steps:batch candidates for the default preset (default {DEFAULT_GRID}; "
                         "none with --quick unless given)")
-    p.add_argument("--grid-runs", default="1",
+    p.add_argument("--grid-runs", type=_counts, default="1",
                    help="vmapped run counts at which every grid point is timed (comma-separated, e.g. 1,32)")
-    p.add_argument("--precisions", default="tensorfloat32", help="extra matmul precisions to time (comma-separated)")
-    p.add_argument("--dtypes", default="", help="compute dtypes to time besides float32 (comma-separated: bfloat16)")
+    p.add_argument("--precisions", type=_names, default="tensorfloat32", help="extra matmul precisions to time (comma-separated)")
+    p.add_argument("--dtypes", type=_names, default="", help="compute dtypes to time besides float32 (comma-separated: bfloat16)")
     p.add_argument("--section", default="train", help="the section of --doc to write (another name keeps the train section)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke test")
     p.add_argument("--time-budget", type=float, default=480.0)
@@ -162,30 +171,29 @@ def main(argv=None):
                  config_for("parallel", 1, **{"policy_agent.burn_in": 10**9, "reward_agent.burn_in": 10**9}))
     plan_trainer("parallel, 1 run, reward_agent=off (SAC)", config_for("parallel", 1, reward_agent="off"))
     # 2. VMAPPED RUNS of the default preset
-    run_counts = [int(r) for r in args.runs.split(",")]
+    run_counts = args.runs
     for runs in [r for r in run_counts if r != 1]:
         plan_trainer(parallel_label(runs), config_for("parallel", runs))
     # 2b. MATMUL PRECISION: the same programs with other float32 matmul precisions
-    for precision in [p for p in args.precisions.split(",") if p]:
+    for precision in args.precisions:
         for runs in sorted({1, max(run_counts)}):
             plan_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
     # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype,
     # each reported against the float32 program of the same runs (runs, dtype, label, baseline's label)
     dtype_pairs = []
-    for dtype in [d for d in args.dtypes.split(",") if d]:
+    for dtype in args.dtypes:
         for runs in sorted({1, max(run_counts)}):
             label = f"{parallel_label(runs)}, compute_dtype={dtype}"
             plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
             dtype_pairs.append((runs, dtype, label, parallel_label(runs)))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
-    for runs in [int(r) for r in args.paper_runs.split(",") if r]:
+    for runs in args.paper_runs:
         plan_trainer(f"paper, {runs} runs", config_for("paper", runs, **paper_overrides))
     # 4. THE GRID that chose the default preset, each point at every --grid-runs count
-    grid_runs = [int(r) for r in args.grid_runs.split(",") if r]
-    grid = args.grid if args.grid is not None else ("" if args.quick else DEFAULT_GRID)
-    grid_points = [g for g in grid.split(",") if g]
+    grid_runs = args.grid_runs
+    grid_points = args.grid if args.grid is not None else ([] if args.quick else _names(DEFAULT_GRID))
     for item in grid_points:
         num_envs, grad_steps, batch = (int(x) for x in item.split(":"))
         sizes = {"num_envs": num_envs, "grad_steps": grad_steps, "chunk_steps": num_envs * (4 if args.quick else 50),
