@@ -177,7 +177,7 @@ def main(argv=None):
     # 2b. MATMUL PRECISION: the same programs with other float32 matmul precisions
     for precision in args.precisions:
         for runs in sorted({1, max(run_counts)}):
-            plan_trainer(f"parallel, {runs} runs, matmul_precision={precision}",
+            plan_trainer(f"{parallel_label(runs)}, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
     # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype,
     # each reported against the float32 program of the same runs (runs, dtype, label, baseline's label)
@@ -190,7 +190,7 @@ def main(argv=None):
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in args.paper_runs:
-        plan_trainer(f"paper, {runs} runs", config_for("paper", runs, **paper_overrides))
+        plan_trainer(f"paper, {n_runs(runs)}", config_for("paper", runs, **paper_overrides))
     # 4. THE GRID that chose the default preset, each point at every --grid-runs count
     grid_runs = args.grid_runs
     grid_points = args.grid if args.grid is not None else ([] if args.quick else _names(DEFAULT_GRID))
