@@ -1,4 +1,12 @@
-"""Shared test set-up: CPU only, a persistent compilation cache, and no silent empty runs."""
+"""Shared test set-up: CPU only, a persistent compilation cache, and no silent empty runs.
+
+A selection without slow tests (the default `make test`) compiles with XLA's backend
+optimisations off (`jax_disable_most_optimizations`, inherited by the CLI subprocesses through
+the environment). Its programs are tiny, so they run about as fast, and on a 2-core CPU a
+ReLara chunk of ant_far compiles in about 22 s instead of 40 s, its init in 7 s instead of 20 s.
+The same code is traced either way; only XLA's optimisation passes differ, and the slow tests
+(learning, benchmarks) keep them, as every training run does.
+"""
 
 import os
 
@@ -16,3 +24,6 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 def pytest_collection_modifyitems(session, config, items):
     if not items:
         raise pytest.UsageError("no tests were selected: an empty test run must not pass")
+    if not any(item.get_closest_marker("slow") for item in items):
+        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+        jax.config.update("jax_disable_most_optimizations", True)
