@@ -2,10 +2,12 @@
 
 A selection without slow tests (the default `make test`) compiles with XLA's backend
 optimisations off (`jax_disable_most_optimizations`, inherited by the CLI subprocesses through
-the environment). Its programs are tiny, so they run about as fast, and on a 2-core CPU a
-ReLara chunk of ant_far compiles in about 22 s instead of 40 s, its init in 7 s instead of 20 s.
-The same code is traced either way; only XLA's optimisation passes differ, and the slow tests
-(learning, benchmarks) keep them, as every training run does.
+the environment). On a 2-core CPU a ReLara chunk of ant_far then compiles in about 22 s instead
+of 40 s, its init in 7 s instead of 20 s. The programs are tiny, so they lose less in run time
+than they save in compile time: the tests that train longest got slower (the studies' merged
+variants, 104 s to 136 s), and the whole default run with an empty cache fell from 1573 s to
+1103 s (2026-12-14). The same code is traced either way; only XLA's optimisation passes differ,
+and the slow tests (learning, benchmarks) keep them, as every training run does.
 """
 
 import os
