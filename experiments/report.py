@@ -95,6 +95,7 @@ COMMANDS = {
     "presets": "python experiments/studies.py presets --tasks mountain_car ant_far --seeds 5 --total-steps 102400",
     "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
     "alpha": "python experiments/studies.py alpha --seeds 5 --total-steps 1e6",
+    "batch": "python experiments/studies.py batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
 # two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).
@@ -468,7 +469,8 @@ def section_table4(results, data, _doc_dir):
 def _comparison(results, data, study, title, variants, note, extra=()):
     data = data.get(study, {})
     lines, cards = header_lines(results, study, data, COMMANDS[study])
-    note = " ".join(x for x in (note, alias_note(study)) if x)
+    note = " ".join(x for x in (note, "Steps/s is the median over chunks; the train wall time excludes compilation.",
+                                alias_note(study)) if x)
     header = ["Task", "variant", "env steps/run", "return (whole training)", "return (final 10%)",
               "steps/s per run", "aggregate steps/s", "compile s", "train wall s"]
     table = []
@@ -502,8 +504,17 @@ def section_quirks(results, data, _doc_dir):
                         "batch_mean": "shaping=batch_mean (authors' code)",
                         "no_bootstrap": "bootstrap_truncation=false (authors' code)"},
                        "The two departures of the authors' code from the paper (docs: the spec's quirks 1 and 2), "
-                       "each switched on alone. Steps/s is the median over chunks; the train wall time excludes "
-                       "compilation.")
+                       "each switched on alone.")
+
+
+def section_batch(results, data, _doc_dir):
+    return _comparison(results, data, "batch", "Batch 256 against the default preset (not in the paper)",
+                       {"default": "12 gradient steps at batch 1024, 6 samples/transition (default)",
+                        "b256_g16": "16 gradient steps at batch 256, 2 samples/transition",
+                        "b256_g12": "12 gradient steps at batch 256, 1.5 samples/transition"},
+                       "The default preset against the two candidates of docs/performance.md (section "
+                       "\"Choosing the default preset\") that scale better over vmapped runs: does less work "
+                       "per gradient step cost learning at equal env steps?")
 
 
 def rows_until(rows, seconds):
@@ -728,7 +739,7 @@ def section_figure4(results, data, doc_dir):
 SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
-            ("results-figure4", section_figure4), ("results-alpha", section_alpha),
+            ("results-figure4", section_figure4), ("results-alpha", section_alpha), ("results-batch", section_batch),
             ("results-wallclock", section_wallclock))
 
 

@@ -6,6 +6,7 @@
     python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
     python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
     python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
+    python experiments/studies.py batch --tasks ant_far mountain_car  # the default preset vs batch 256 (docs/performance.md's candidates)
     python experiments/studies.py alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
     python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
     python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
@@ -70,6 +71,13 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # preset's chunk) both presets train exactly the same env steps, and a row every 2048 env steps
     # (a few seconds) lets report.py compare the presets at equal wall clock; the chunk size changes no maths.
     "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=2048"])],
+    # Not in the paper: the default preset (12 gradient steps at batch 1024, 6 samples per collected
+    # transition) against the candidates with less work per gradient step that docs/performance.md
+    # times (batch 256: 16 gradient steps keep the default's one-run speed and scale better over
+    # vmapped runs; 12 are faster still). They replay each transition 2 and 1.5 times.
+    "batch": [("default", ["beta=0.2"]),
+              ("b256_g16", ["beta=0.2", "grad_steps=16", "policy_agent.batch_size=256", "reward_agent.batch_size=256"]),
+              ("b256_g12", ["beta=0.2", "grad_steps=12", "policy_agent.batch_size=256", "reward_agent.batch_size=256"])],
     # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
     # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
     # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).
@@ -83,7 +91,7 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
 STUDY_TASKS = {"figure4": ("mountain_car",)}
 # (study, variant) -> (study, variant) whose runs it reuses when both compose to the same config.
 ALIASES = {("table2", "sa"): ("table1", "relara"), ("table3", "always"): ("table1", "relara"),
-           ("quirks", "default"): ("table1", "relara")}
+           ("quirks", "default"): ("table1", "relara"), ("batch", "default"): ("table1", "relara")}
 # Figure 4's grid: car positions over the whole track; velocity and action input 0.
 FIELD_POSITIONS = tuple(round(-1.2 + 0.05 * i, 4) for i in range(37))
 FIELD_QUANTILES = (0.1, 0.9)

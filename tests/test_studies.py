@@ -91,6 +91,24 @@ def test_alias_is_refused_when_the_configs_differ(tmp_path):
     assert studies.alias_of(args, "table2", "mountain_car", "s", same) is None  # no alias declared
 
 
+def test_every_alias_composes_to_the_config_it_reuses_and_the_batch_study_has_its_stated_sizes():
+    studies = _load("studies")
+    from relara_jax.cli import compose
+
+    args = studies.parse_args(["table1", "--tasks", "ant_far"])
+    config = {(study, variant): compose(studies.overrides_for(args, "ant_far", extra))
+              for study, variants in studies.STUDIES.items() for variant, extra in variants}
+    for alias, target in studies.ALIASES.items():
+        assert config[alias] == config[target], (alias, target)
+    # the report's labels: samples per collected transition = grad_steps x batch / num_envs
+    for variant, (grad_steps, batch, samples) in {"default": (12, 1024, 6.0), "b256_g16": (16, 256, 2.0),
+                                                  "b256_g12": (12, 256, 1.5)}.items():
+        c = config[("batch", variant)]
+        assert (c.num_envs, c.grad_steps, c.policy_agent.batch_size, c.reward_agent.batch_size) == (2048, grad_steps, batch, batch)
+        assert c.grad_steps * c.policy_agent.batch_size / c.num_envs == samples
+    assert config[("batch", "b256_g16")] != config[("table1", "relara")]
+
+
 def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
     import jax
     import jax.numpy as jnp
