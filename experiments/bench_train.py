@@ -171,19 +171,18 @@ def main(argv=None):
                  config_for("parallel", 1, **{"policy_agent.burn_in": 10**9, "reward_agent.burn_in": 10**9}))
     plan_trainer("parallel, 1 run, reward_agent=off (SAC)", config_for("parallel", 1, reward_agent="off"))
     # 2. VMAPPED RUNS of the default preset
-    run_counts = args.runs
-    for runs in [r for r in run_counts if r != 1]:
+    for runs in [r for r in args.runs if r != 1]:
         plan_trainer(parallel_label(runs), config_for("parallel", runs))
     # 2b. MATMUL PRECISION: the same programs with other float32 matmul precisions
     for precision in args.precisions:
-        for runs in sorted({1, max(run_counts)}):
+        for runs in sorted({1, max(args.runs)}):
             plan_trainer(f"{parallel_label(runs)}, matmul_precision={precision}",
                          config_for("parallel", runs, matmul_precision=precision))
     # 2c. COMPUTE DTYPE: the same programs with the networks' activations in another dtype,
     # each reported against the float32 program of the same runs (runs, dtype, label, baseline's label)
     dtype_pairs = []
     for dtype in args.dtypes:
-        for runs in sorted({1, max(run_counts)}):
+        for runs in sorted({1, max(args.runs)}):
             label = f"{parallel_label(runs)}, compute_dtype={dtype}"
             plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
             dtype_pairs.append((runs, dtype, label, parallel_label(runs)))
@@ -192,13 +191,12 @@ def main(argv=None):
     for runs in args.paper_runs:
         plan_trainer(f"paper, {n_runs(runs)}", config_for("paper", runs, **paper_overrides))
     # 4. THE GRID that chose the default preset, each point at every --grid-runs count
-    grid_runs = args.grid_runs
     grid_points = args.grid if args.grid is not None else ([] if args.quick else _names(DEFAULT_GRID))
     for item in grid_points:
         num_envs, grad_steps, batch = (int(x) for x in item.split(":"))
         sizes = {"num_envs": num_envs, "grad_steps": grad_steps, "chunk_steps": num_envs * (4 if args.quick else 50),
                  "policy_agent.batch_size": batch, "reward_agent.batch_size": batch}
-        for runs in grid_runs:
+        for runs in args.grid_runs:
             plan_trainer(grid_label(item, runs), config_for("parallel", runs, sizes=sizes))
 
     # Physics first, on a quiet machine; then every trainer compiles in the pool, and (unless
@@ -263,7 +261,7 @@ def main(argv=None):
     grid_lines = []
     for point in grid_points:
         base = by_label.get(grid_label(point, 1))
-        for runs in [r for r in grid_runs if r != 1]:
+        for runs in [r for r in args.grid_runs if r != 1]:
             e = by_label.get(grid_label(point, runs))
             if e and base:
                 grid_lines.append(f"grid {point}: {n_runs(runs)} {e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.1f}× "
