@@ -25,6 +25,7 @@ from collections import defaultdict
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _bench_util as bu  # noqa: E402
+import studies  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_RUN = "not yet run"
@@ -508,11 +509,13 @@ def section_quirks(results, data, _doc_dir):
 
 
 def section_batch(results, data, _doc_dir):
-    return _comparison(results, data, "batch", "Batch 256 against the default preset (not in the paper)",
-                       {"default": "12 gradient steps at batch 1024, 6 samples/transition (default)",
-                        "b256_g16": "16 gradient steps at batch 256, 2 samples/transition",
-                        "b256_g12": "12 gradient steps at batch 256, 1.5 samples/transition"},
-                       "The default preset against the two candidates of docs/performance.md (section "
+    labels = {"default": "2048 envs, 12 gradient steps at batch 1024, 6 samples/transition (default)"}
+    for envs, grad_steps, batch in studies.BATCH_CANDIDATES:
+        labels[f"e{envs}_g{grad_steps}_b{batch}"] = (f"{envs} envs, {grad_steps} gradient steps at batch {batch}, "
+                                                     f"{grad_steps * batch / envs:g} samples/transition")
+    return _comparison(results, data, "batch", "Less work per gradient step against the default preset (not in the paper)",
+                       labels,
+                       "The default preset against the candidates of docs/performance.md (section "
                        "\"Choosing the default preset\") that scale better over vmapped runs: does less work "
                        "per gradient step cost learning at equal env steps?")
 

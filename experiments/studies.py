@@ -6,7 +6,7 @@
     python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
     python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
     python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
-    python experiments/studies.py batch --tasks ant_far mountain_car  # the default preset vs batch 256 (docs/performance.md's candidates)
+    python experiments/studies.py batch --tasks ant_far mountain_car  # the default preset vs less work per gradient step (docs/performance.md's candidates)
     python experiments/studies.py alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
     python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
     python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
@@ -55,6 +55,16 @@ TASKS = ("ant_stand", "ant_speed", "ant_far", "ant_very_far", "walker_keep", "hu
          "mountain_car")
 BETAS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
+# The batch study's candidates: (num_envs, grad_steps, batch size of both agents).
+BATCH_CANDIDATES = ((2048, 16, 256), (1024, 6, 256), (1024, 8, 256), (2048, 16, 128))
+
+
+def batch_sizes(num_envs: int, grad_steps: int, batch: int) -> list[str]:
+    """The overrides of one batch-study candidate."""
+    return [f"num_envs={num_envs}", f"grad_steps={grad_steps}", f"policy_agent.batch_size={batch}",
+            f"reward_agent.batch_size={batch}"]
+
+
 # study -> list of (variant, overrides). `preset` is filled in per variant (the presets study sets its own).
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "table1": [("relara", ["beta=0.2"]), ("sac", ["reward_agent=off"]), ("td3", ["algo=td3"]), ("ppo", ["algo=ppo"]),
@@ -71,13 +81,12 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # preset's chunk) both presets train exactly the same env steps, and a row every 2048 env steps
     # (a few seconds) lets report.py compare the presets at equal wall clock; the chunk size changes no maths.
     "presets": [("parallel", ["beta=0.2", "preset=parallel"]), ("paper", ["beta=0.2", "preset=paper", "chunk_steps=2048"])],
-    # Not in the paper: the default preset (12 gradient steps at batch 1024, 6 samples per collected
-    # transition) against the candidates with less work per gradient step that docs/performance.md
-    # times (batch 256: 16 gradient steps keep the default's one-run speed and scale better over
-    # vmapped runs; 12 are faster still). They replay each transition 2 and 1.5 times.
-    "batch": [("default", ["beta=0.2"]),
-              ("b256_g16", ["beta=0.2", "grad_steps=16", "policy_agent.batch_size=256", "reward_agent.batch_size=256"]),
-              ("b256_g12", ["beta=0.2", "grad_steps=12", "policy_agent.batch_size=256", "reward_agent.batch_size=256"])],
+    # Not in the paper: the default preset (2048 envs, 12 gradient steps at batch 1024, 6 samples per
+    # collected transition) against the candidates with less work per gradient step that
+    # docs/performance.md times ("Choosing the default preset"): they scale better over vmapped
+    # runs, and replay each transition 1 to 2 times. A candidate is named e{num_envs}_g{grad_steps}_b{batch}.
+    "batch": [("default", ["beta=0.2"])] + [(f"e{e}_g{g}_b{b}", ["beta=0.2", *batch_sizes(e, g, b)])
+                                            for e, g, b in BATCH_CANDIDATES],
     # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
     # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
     # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).

@@ -1,6 +1,7 @@
 """CPU smoke test of experiments/studies.py and experiments/report.py: a tiny Table 1 on mountain_car."""
 
 import csv
+import dataclasses
 import json
 
 import pytest
@@ -100,13 +101,20 @@ def test_every_alias_composes_to_the_config_it_reuses_and_the_batch_study_has_it
               for study, variants in studies.STUDIES.items() for variant, extra in variants}
     for alias, target in studies.ALIASES.items():
         assert config[alias] == config[target], (alias, target)
-    # the report's labels: samples per collected transition = grad_steps x batch / num_envs
-    for variant, (grad_steps, batch, samples) in {"default": (12, 1024, 6.0), "b256_g16": (16, 256, 2.0),
-                                                  "b256_g12": (12, 256, 1.5)}.items():
-        c = config[("batch", variant)]
-        assert (c.num_envs, c.grad_steps, c.policy_agent.batch_size, c.reward_agent.batch_size) == (2048, grad_steps, batch, batch)
-        assert c.grad_steps * c.policy_agent.batch_size / c.num_envs == samples
-    assert config[("batch", "b256_g16")] != config[("table1", "relara")]
+    # the batch study: each candidate composes to the sizes its name and the report's label state
+    default = config[("batch", "default")]
+    assert (default.num_envs, default.grad_steps, default.policy_agent.batch_size) == (2048, 12, 1024)
+    assert {v for v, _ in studies.STUDIES["batch"]} == {"default"} | {
+        f"e{e}_g{g}_b{b}" for e, g, b in studies.BATCH_CANDIDATES}
+    for envs, grad_steps, batch in studies.BATCH_CANDIDATES:
+        c = config[("batch", f"e{envs}_g{grad_steps}_b{batch}")]
+        assert (c.num_envs, c.grad_steps, c.policy_agent.batch_size, c.reward_agent.batch_size) == (
+            envs, grad_steps, batch, batch)
+        assert c != config[("table1", "relara")]
+        same_sizes = dataclasses.replace(
+            c, num_envs=2048, grad_steps=12, policy_agent=dataclasses.replace(c.policy_agent, batch_size=1024),
+            reward_agent=dataclasses.replace(c.reward_agent, batch_size=1024))
+        assert same_sizes == default  # nothing else differs
 
 
 def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
