@@ -51,6 +51,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _bench_util as bu  # noqa: E402
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 TASKS = ("ant_stand", "ant_speed", "ant_far", "ant_very_far", "walker_keep", "humanoid_keep", "humanoid_stand",
          "mountain_car")
 BETAS = (0.1, 0.2, 0.3, 0.4, 0.5)
@@ -349,7 +351,7 @@ def run_program(args, config, items: list[Item], card: str, prepared=None) -> li
             "date": date, "versions": bu.versions(), "compile_s": result.compile_seconds,
             "train_s": result.train_seconds, "total_s": total_s, "num_runs": item.config.num_runs,
             "trained_steps": config.trained_steps,
-            "command": "python experiments/studies.py " + " ".join(sys.argv[1:]) if sys.argv[1:] else None,
+            "command": args.command,
             "config": item.config.to_dict(),
             # a merged program: its runs, variants and items (the train seconds are the program's)
             **({"program": program} if program else {}),
@@ -422,6 +424,8 @@ def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    # the command as run, for the sidecars (paths outside the repository shown as <dir>/...)
+    args.command = bu.display_command("experiments/studies.py", sys.argv[1:] if argv is None else argv, ROOT)
     if args.variants:
         valid = sorted({v for study in args.study for v, _ in STUDIES[study]})
         unknown = sorted(set(args.variants) - set(valid))

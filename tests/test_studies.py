@@ -27,6 +27,9 @@ def test_table1_smoke_then_report(tmp_path):
         assert all(r["episode_return_mean"] != "" for r in rows)
         assert 0 < float(rows[-1]["policy_agent/alpha"]) <= 1  # α is kept: it explains SAC-family results
         assert (rows[-1]["reward_agent/alpha"] != "") == (variant == "relara")
+        meta = json.loads((out / "table1" / f"mountain_car__{variant}.json").read_text())
+        assert meta["command"].startswith("python experiments/studies.py table1 --tasks mountain_car")
+        assert meta["command"].endswith("--out '<dir>/results'") and str(tmp_path) not in meta["command"]
     # A second call skips the existing variants (a study continues where it stopped).
     mtime = (out / "table1" / "mountain_car__sac.csv").stat().st_mtime_ns
     assert studies.main(argv) == 0
