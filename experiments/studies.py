@@ -127,7 +127,7 @@ def parse_args(argv=None):
                    help="default: every task (a study bound to some tasks, figure4, keeps only those)")
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1, vmapped in one program")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
-    p.add_argument("--preset", default="parallel", choices=("parallel", "paper"),
+    p.add_argument("--preset", default="parallel", choices=("parallel", "paper", "sweep"),
                    help="preset of every variant (the presets study runs both)")
     p.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE", help="overrides appended to every variant")
     p.add_argument("--variants", nargs="*", default=None, help="only these variants of the study")

@@ -118,6 +118,10 @@ def test_every_alias_composes_to_the_config_it_reuses_and_the_batch_study_has_it
             c, num_envs=2048, grad_steps=12, policy_agent=dataclasses.replace(c.policy_agent, batch_size=1024),
             reward_agent=dataclasses.replace(c.reward_agent, batch_size=1024))
         assert same_sizes == default  # nothing else differs
+    # preset=sweep is the candidate e2048_g16_b128 by name (and TD3's batch follows the SAC agents')
+    sweep = compose(studies.overrides_for(args, "ant_far", ["beta=0.2", "preset=sweep"]))
+    assert sweep.preset == "sweep" and sweep.td3.batch_size == 128
+    assert dataclasses.replace(sweep, preset="parallel", td3=default.td3) == config[("batch", "e2048_g16_b128")]
 
 
 def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():

@@ -1,4 +1,4 @@
-# The composed training config. Groups: env=<task>, preset=<paper|parallel>, reward_agent=<on|off>.
+# The composed training config. Groups: env=<task>, preset=<parallel|paper|sweep>, reward_agent=<on|off>.
 # Plain overrides follow, e.g. `beta=0.3 num_envs=1024 total_steps=2e6 seed=[0,1,2]`.
 defaults:
   - _self_
