@@ -51,6 +51,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _bench_util as bu  # noqa: E402
 
+from relara_jax.conf import presets  # noqa: E402
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 TASKS = ("ant_stand", "ant_speed", "ant_far", "ant_very_far", "walker_keep", "humanoid_keep", "humanoid_stand",
@@ -127,7 +129,7 @@ def parse_args(argv=None):
                    help="default: every task (a study bound to some tasks, figure4, keeps only those)")
     p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1, vmapped in one program")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
-    p.add_argument("--preset", default="parallel", choices=("parallel", "paper", "sweep"),
+    p.add_argument("--preset", default="parallel", choices=presets(),
                    help="preset of every variant (the presets study runs both)")
     p.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE", help="overrides appended to every variant")
     p.add_argument("--variants", nargs="*", default=None, help="only these variants of the study")

@@ -40,11 +40,9 @@ def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
     if "Could not find 'env/" in str(error) or "In 'config': Could not find 'env" in str(error):
         return f"unknown env in {list(overrides)}; valid choices: {', '.join(envs.names())}"
     if "Could not find 'preset/" in str(error):
-        import importlib.resources
+        from relara_jax.conf import presets
 
-        names = sorted(p.name[:-5] for p in importlib.resources.files("relara_jax.conf.preset").iterdir()
-                       if p.name.endswith(".yaml"))
-        return f"unknown preset; valid choices: {', '.join(names)}"
+        return f"unknown preset; valid choices: {', '.join(presets())}"
     if "Could not find 'reward_agent/" in str(error):
         return "reward_agent must be on or off (or set reward_agent.<key>=...)"
     if "not in struct" in str(error) or "Could not override" in str(error):
