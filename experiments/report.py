@@ -509,10 +509,11 @@ def section_quirks(results, data, _doc_dir):
 
 
 def section_batch(results, data, _doc_dir):
-    labels = {"default": "2048 envs, 12 gradient steps at batch 1024, 6 samples/transition (default)"}
-    for envs, grad_steps, batch in studies.BATCH_CANDIDATES:
-        labels[f"e{envs}_g{grad_steps}_b{batch}"] = (f"{envs} envs, {grad_steps} gradient steps at batch {batch}, "
-                                                     f"{grad_steps * batch / envs:g} samples/transition")
+    def label(envs, grad_steps, batch):
+        return f"{envs} envs, {grad_steps} gradient steps at batch {batch}, {grad_steps * batch / envs:g} samples/transition"
+
+    labels = {"default": label(2048, 12, 1024) + " (default)",
+              **{studies.batch_variant(*sizes): label(*sizes) for sizes in studies.BATCH_CANDIDATES}}
     return _comparison(results, data, "batch", "Less work per gradient step against the default preset (not in the paper)",
                        labels,
                        "The default preset against the candidates of docs/performance.md (section "

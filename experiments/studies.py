@@ -63,6 +63,11 @@ BETAS = (0.1, 0.2, 0.3, 0.4, 0.5)
 BATCH_CANDIDATES = ((2048, 16, 256), (1024, 6, 256), (1024, 8, 256), (2048, 16, 128))
 
 
+def batch_variant(num_envs: int, grad_steps: int, batch: int) -> str:
+    """The variant name of one batch-study candidate."""
+    return f"e{num_envs}_g{grad_steps}_b{batch}"
+
+
 def batch_sizes(num_envs: int, grad_steps: int, batch: int) -> list[str]:
     """The overrides of one batch-study candidate."""
     return [f"num_envs={num_envs}", f"grad_steps={grad_steps}", f"policy_agent.batch_size={batch}",
@@ -89,8 +94,8 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # collected transition) against the candidates with less work per gradient step that
     # docs/performance.md times ("Choosing the default preset"): they scale better over vmapped
     # runs, and replay each transition 1 to 2 times. A candidate is named e{num_envs}_g{grad_steps}_b{batch}.
-    "batch": [("default", ["beta=0.2"])] + [(f"e{e}_g{g}_b{b}", ["beta=0.2", *batch_sizes(e, g, b)])
-                                            for e, g, b in BATCH_CANDIDATES],
+    "batch": [("default", ["beta=0.2"])] + [(batch_variant(*sizes), ["beta=0.2", *batch_sizes(*sizes)])
+                                            for sizes in BATCH_CANDIDATES],
     # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
     # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
     # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).
