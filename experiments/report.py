@@ -97,6 +97,7 @@ COMMANDS = {
     "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
     "alpha": "python experiments/studies.py alpha --seeds 5 --total-steps 1e6",
     "batch": "python experiments/studies.py batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
+    "sweep_preset": "python experiments/studies.py sweep_preset --tasks ant_far ant_stand --seeds 32 --total-steps 1e6",
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
 # two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).
@@ -521,6 +522,92 @@ def section_batch(results, data, _doc_dir):
                        "per gradient step cost learning at equal env steps?")
 
 
+def median(xs):
+    """The median (upper, for an even count) of the finite values of `xs`; NaN when there are none."""
+    xs = sorted(_finite(xs))
+    return xs[len(xs) // 2] if xs else float("nan")
+
+
+def difference(a, b):
+    """'a - b (z combined s.e.)' of two (mean, s.e., n) triples."""
+    if not (a[2] and b[2]) or a[1] != a[1] or b[1] != b[1]:
+        return "–"
+    combined = math.sqrt(a[1] ** 2 + b[1] ** 2)
+    z = (a[0] - b[0]) / combined if combined > 0 else float("nan")
+    return f"{a[0] - b[0]:+.2f} ({z:+.1f} s.e.)"
+
+
+def section_sweep_preset(results, data, doc_dir):
+    """A many-seed sweep on one card: the default preset against preset=sweep, which trains more
+    env steps per run in the same program size. Compared at the default's env steps per run and
+    at its train wall time T (each run's chunks up to then)."""
+    study = data.get("sweep_preset", {})
+    lines, cards = header_lines(results, "sweep_preset", study, COMMANDS["sweep_preset"])
+    names = {"parallel": "default (`preset=parallel`: 2048 envs, 12 gradient steps at batch 1024)",
+             "sweep": "`preset=sweep` (2048 envs, 16 gradient steps at batch 128)"}
+    trained_header = ["Task", "variant", "card", "runs", "env steps/run", "train wall s", "steps/s per run",
+                      "aggregate env steps/s", "compile s"]
+    budget_header = ["Task", "budget", "variant", "env steps/run by then", "return (whole training so far)",
+                     "return (final 10% so far)", "final 10%: sweep - default"]
+    trained, budgets, plots = [], [], []
+    for task in TASKS:
+        present = {v: study[(task, v)] for v in names if (task, v) in study}
+        if not present:
+            continue
+        for variant, rows in present.items():
+            last = max(rows, key=lambda r: r["env_steps"])
+            compile_s = last["compile_s"] if isinstance(last["compile_s"], float) else float("nan")
+            trained.append([f"`{task}`", names[variant], rows[0].get("card", ""), str(len(by_run(rows))),
+                            f"{int(last['env_steps']):,}", f"{max(r['wall_time'] for r in rows):.1f}",
+                            bu.fmt_rate(median([r["steps_per_s"] for r in rows])),
+                            bu.fmt_rate(median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])),
+                            "–" if compile_s != compile_s else f"{compile_s:.1f}"])
+        default = present.get("parallel")
+        if default is None:
+            budgets.append([f"`{task}`", "the default's", NOT_RUN, NOT_RUN, NOT_RUN, NOT_RUN, "–"])
+        else:
+            steps, seconds = max(r["env_steps"] for r in default), max(r["wall_time"] for r in default)
+            for label, column, limit in ((f"equal env steps: {int(steps):,}", "env_steps", steps),
+                                         (f"equal wall clock: the default's T = {seconds:.1f} s", "wall_time", seconds)):
+                finals = {}
+                for variant in names:
+                    rows = present.get(variant)
+                    done = [r for r in rows if r[column] <= limit] if rows else []
+                    if not done:
+                        budgets.append([f"`{task}`", label, names[variant], NOT_RUN if not rows else "no chunk by then",
+                                        "–", "–", "–"])
+                        continue
+                    whole, final, reached = run_stats(done)
+                    finals[variant] = final
+                    budgets.append([f"`{task}`", label, names[variant], f"{reached:,}", fmt_task(task, whole),
+                                    fmt_task(task, final),
+                                    difference(final, finals["parallel"]) if variant == "sweep" and "parallel" in finals
+                                    else "–"])
+        png = f"sweep_preset_{task}.png"
+        plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
+                     [(f"{names[v].split(' (')[0]}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
+                      for v, r in present.items()])
+        plots.append(f"![{task}: default vs preset=sweep](plots/{png})")
+    note = ("Not in the paper. A sweep of many seeds in one vmapped program, as a researcher would run it on one "
+            "card: the default preset for `--total-steps` env steps per run, and `preset=sweep` for "
+            f"{studies.STEP_FACTORS[('sweep_preset', 'sweep')]:g}x as many (its 32-run aggregate was about 2.2x "
+            "the default's in docs/performance.md), so that its curve covers the default's train wall time. Both "
+            "are compared at the default's env steps per run, and at its train wall time T: each run's chunks "
+            "that had ended by then (the wall clock is training time from the first chunk and excludes "
+            "compilation). Returns as Table 1: per run the mean over chunks (whole training) and over the last "
+            "10% of chunks, then mean ± s.e. across seeds; the last column is the sweep preset's final-10% "
+            "return minus the default's, in units of their combined standard error.")
+    if not trained:
+        trained = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in names.values()]
+        budgets = [[NOT_RUN] * len(budget_header)]
+    return "\n".join(["## A 32-seed sweep: the default preset against `preset=sweep` at equal wall clock (not in the paper)",
+                      "", *lines, "", note, "", bu.markdown_table(trained_header, trained), "",
+                      bu.markdown_table(budget_header, budgets), "",
+                      *([("Learning curves (mean ± s.e. across seeds) against env steps and against train wall "
+                          "clock:"), "", *plots, ""] if plots else []),
+                      honesty(cards, results, "sweep_preset"), ""])
+
+
 def rows_until(rows, seconds):
     """The rows of the chunks that had ended by `seconds` of training (`wall_time` <= seconds)."""
     return [r for r in rows if r["wall_time"] <= seconds]
@@ -744,7 +831,7 @@ SECTIONS = (("results-table1", section_table1), ("results-table2", section_table
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
             ("results-figure4", section_figure4), ("results-alpha", section_alpha), ("results-batch", section_batch),
-            ("results-wallclock", section_wallclock))
+            ("results-sweep_preset", section_sweep_preset), ("results-wallclock", section_wallclock))
 
 
 def main(argv=None) -> int:

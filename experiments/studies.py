@@ -7,6 +7,7 @@
     python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
     python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
     python experiments/studies.py batch --tasks ant_far mountain_car  # the default preset vs less work per gradient step (docs/performance.md's candidates)
+    python experiments/studies.py sweep_preset --tasks ant_far ant_stand  # 32 seeds: the default preset vs preset=sweep at equal wall clock
     python experiments/studies.py alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
     python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
     python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
@@ -96,6 +97,12 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     # runs, and replay each transition 1 to 2 times. A candidate is named e{num_envs}_g{grad_steps}_b{batch}.
     "batch": [("default", ["beta=0.2"])] + [(batch_variant(*sizes), ["beta=0.2", *batch_sizes(*sizes)])
                                             for sizes in BATCH_CANDIDATES],
+    # Not in the paper: a 32-seed sweep on one GPU, the default preset against preset=sweep (2048 envs,
+    # 16 gradient steps at batch 128), which trains about 2.2x the aggregate env steps/s at 32 runs
+    # (docs/performance.md). preset=sweep trains STEP_FACTORS x the env steps, so that its curve
+    # covers the default's train wall time; report.py compares both at equal env steps and at the
+    # default's train wall time.
+    "sweep_preset": [("parallel", ["beta=0.2", "preset=parallel"]), ("sweep", ["beta=0.2", "preset=sweep"])],
     # Not in the paper: the default preset makes ~5,950 gradient steps per agent in 1M env steps, in
     # which Adam at alpha_lr 1e-4 can lower alpha only from 1 to about 0.55. Table 1's SAC-family
     # columns against the same runs with a faster alpha (and the paper's reward agent, no entropy term).
@@ -107,6 +114,10 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
 }
 # Studies that only make sense on some tasks (the default of --tasks for them).
 STUDY_TASKS = {"figure4": ("mountain_car",)}
+# Studies whose seeds default to other than --seeds' 5 (a sweep study is about many vmapped runs).
+STUDY_SEEDS = {"sweep_preset": 32}
+# (study, variant) -> its env steps per run as a multiple of --total-steps.
+STEP_FACTORS = {("sweep_preset", "sweep"): 2.4}
 # (study, variant) -> (study, variant) whose runs it reuses when both compose to the same config.
 ALIASES = {("table2", "sa"): ("table1", "relara"), ("table3", "always"): ("table1", "relara"),
            ("quirks", "default"): ("table1", "relara"), ("batch", "default"): ("table1", "relara")}
@@ -132,7 +143,8 @@ def parse_args(argv=None):
     p.add_argument("study", nargs="+", choices=sorted(STUDIES), help="one or more studies, trained task by task")
     p.add_argument("--tasks", nargs="+", default=None, choices=TASKS,
                    help="default: every task (a study bound to some tasks, figure4, keeps only those)")
-    p.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1, vmapped in one program")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="seeds 0..N-1, vmapped in one program (default: 5; 32 for sweep_preset)")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
     p.add_argument("--preset", default="parallel", choices=presets(),
                    help="preset of every variant (the presets study runs both)")
@@ -155,15 +167,21 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def overrides_for(args, task: str, variant_overrides: list[str]) -> list[str]:
+def overrides_for(args, task: str, variant_overrides: list[str], study: str | None = None,
+                  variant: str | None = None) -> list[str]:
+    """The overrides of one variant on one task: its own, then the seeds, env steps and logging
+    settings of the command (the seeds and the env-steps multiple of `study`/`variant`, when
+    given: `STUDY_SEEDS`, `STEP_FACTORS`), then `--extra`."""
+    seeds = args.seeds if args.seeds is not None else STUDY_SEEDS.get(study, 5)
+    total_steps = int(args.total_steps * STEP_FACTORS.get((study, variant), 1.0))
     has_preset = any(o.startswith("preset=") for o in variant_overrides)
     base = [f"env={task}"]
     if not has_preset:
         base.append(f"preset={args.preset}")
     base += variant_overrides
     base += [
-        "seed=[" + ",".join(str(s) for s in range(args.seeds)) + "]",
-        f"total_steps={int(args.total_steps)}",
+        "seed=[" + ",".join(str(s) for s in range(seeds)) + "]",
+        f"total_steps={total_steps}",
         "progress=false",
         "tensorboard=false",
     ]
@@ -425,8 +443,8 @@ def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
     target = ALIASES.get((study, variant))
     if target is None or not os.path.exists(csv_path(args, target[0], task, target[1])):
         return None
-    other = dict(STUDIES[target[0]])[target[1]]
-    return csv_path(args, target[0], task, target[1]) if compose(overrides_for(args, task, other)) == config else None
+    other = overrides_for(args, task, dict(STUDIES[target[0]])[target[1]], *target)
+    return csv_path(args, target[0], task, target[1]) if compose(other) == config else None
 
 
 def main(argv=None) -> int:
@@ -456,7 +474,7 @@ def main(argv=None) -> int:
         for task in tasks:
             for study, variants in chosen.items():
                 for variant, extra in variants if runs_on(study, task) else ():
-                    overrides = overrides_for(args, task, extra)
+                    overrides = overrides_for(args, task, extra, study, variant)
                     print(f"{study} {task} {variant}: {' '.join(overrides)}")
                     items.append(Item(study, task, variant, overrides, compose(overrides)))
         for config, group in programs_for(args, items):
@@ -472,7 +490,7 @@ def main(argv=None) -> int:
                 if not args.force and os.path.exists(csv_path(args, study, task, variant)):
                     print(f"[{study}] {task} {variant}: skipped (its CSV exists; --force re-runs it)", flush=True)
                     continue
-                overrides = overrides_for(args, task, extra)
+                overrides = overrides_for(args, task, extra, study, variant)
                 # Hydra's compose is not thread-safe, so every config is composed here, on the main thread.
                 config = compose(overrides)
                 reused = alias_of(args, study, task, variant, config)

@@ -307,3 +307,70 @@ def test_a_program_whose_estimated_training_does_not_fit_the_time_limit_is_not_s
     argv[argv.index("--time-limit-min") + 1] = "10"
     assert studies.main(argv) == 0
     assert (out / "table2" / "mountain_car__sa.csv").exists()
+
+
+def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_at_equal_steps_and_time(tmp_path):
+    """The sweep_preset study: 32 seeds by default, preset=sweep trained STEP_FACTORS x the env
+    steps; its report section from synthetic CSVs (no training), every cell computed by hand."""
+    studies, report = _load("studies"), _load("report")
+    from relara_jax.cli import compose
+
+    args = studies.parse_args(["sweep_preset", "--tasks", "ant_far"])
+    variants = dict(studies.STUDIES["sweep_preset"])
+    default = compose(studies.overrides_for(args, "ant_far", variants["parallel"], "sweep_preset", "parallel"))
+    sweep = compose(studies.overrides_for(args, "ant_far", variants["sweep"], "sweep_preset", "sweep"))
+    assert default.seeds == tuple(range(32)) and sweep.seeds == tuple(range(32))
+    assert (default.preset, default.num_envs, default.grad_steps, default.policy_agent.batch_size) == ("parallel", 2048, 12, 1024)
+    assert (sweep.preset, sweep.num_envs, sweep.grad_steps, sweep.policy_agent.batch_size) == ("sweep", 2048, 16, 128)
+    assert (default.total_steps, sweep.total_steps) == (1_000_000, 2_400_000)
+    # --seeds still wins, and the other studies keep 5 seeds and --total-steps
+    assert compose(studies.overrides_for(studies.parse_args(["sweep_preset", "--seeds", "3"]), "ant_far",
+                                         variants["sweep"], "sweep_preset", "sweep")).seeds == (0, 1, 2)
+    table1 = compose(studies.overrides_for(args, "ant_far", ["beta=0.2"], "table1", "relara"))
+    assert table1.seeds == tuple(range(5)) and table1.total_steps == 1_000_000
+
+    out = tmp_path / "results"
+    (out / "sweep_preset").mkdir(parents=True)
+
+    def write(variant, chunks):  # chunks: (env_steps, wall_time, (return of run 0, return of run 1))
+        with (out / "sweep_preset" / f"ant_far__{variant}.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
+                        "aggregate_steps_per_s", "episode_return_mean", "compile_s", "card", "date"])
+            for chunk, (steps, wall, returns) in enumerate(chunks):
+                for run, ret in enumerate(returns):
+                    w.writerow([variant, "ant_far", run, run, 0.2, chunk, steps, wall, 1000.0 * (chunk + 1),
+                                2000.0 * (chunk + 1), ret, 30.0, "test card", "2026-01-01 00:00 UTC"])
+
+    # the default: 2 chunks, T = 20 s; the sweep: 4 chunks of the same env steps, 8 s each
+    write("parallel", [(100, 10.0, (1.0, 3.0)), (200, 20.0, (2.0, 4.0))])
+    write("sweep", [(100, 8.0, (0.0, 2.0)), (200, 16.0, (2.0, 2.0)), (300, 24.0, (4.0, 6.0)), (400, 32.0, (5.0, 9.0))])
+    doc = tmp_path / "results.md"
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    section = text[text.index("<!-- BEGIN results-sweep_preset -->"):text.index("<!-- END results-sweep_preset -->")]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
+            if line.startswith("| `ant_far`")]
+    trained = [r for r in rows if len(r) == 9]
+    budgets = {(r[1].split(":")[0], r[2].split(" ")[0]): r[3:] for r in rows if len(r) == 7}
+    # what each trained: runs, env steps, train wall time, median steps/s (chunk 2 of 2; 3 of 4), compile
+    assert [r[3:] for r in trained] == [["2", "200", "20.0", "2k", "4k", "30.0"],
+                                        ["2", "400", "32.0", "3k", "6k", "30.0"]]
+    # equal env steps (200): default runs (1.5, 3.5) whole, (2, 4) final; sweep runs (1, 2) whole, (2, 2) final
+    assert budgets[("equal env steps", "default")] == ["200", "2.50 ± 1.00", "3.00 ± 1.00", "–"]
+    assert budgets[("equal env steps", "`preset=sweep`")] == ["200", "1.50 ± 0.50", "2.00 ± 0.00", "-1.00 (-1.0 s.e.)"]
+    # equal wall clock (T = 20 s): the sweep's chunks that ended by 20 s are the same two
+    assert budgets[("equal wall clock", "`preset=sweep`")] == ["200", "1.50 ± 0.50", "2.00 ± 0.00", "-1.00 (-1.0 s.e.)"]
+    assert "equal wall clock: the default's T = 20.0 s" in section
+    assert "![ant_far: default vs preset=sweep](plots/sweep_preset_ant_far.png)" in section
+    png = tmp_path / "plots" / "sweep_preset_ant_far.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # a longer wall clock budget reaches more of the sweep: T = 25 s takes its first 3 chunks
+    (out / "sweep_preset" / "ant_far__parallel.csv").unlink()
+    write("parallel", [(100, 12.5, (1.0, 3.0)), (200, 25.0, (2.0, 4.0))])
+    assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("| `ant_far` | equal wall clock") and "preset=sweep" in x)
+    # runs (0, 2, 4) and (2, 2, 6): whole 2 and 3.33; final 10% = the last chunk: 4 and 6
+    assert "| 300 | 2.67 ± 0.67 | 5.00 ± 1.00 | +2.00 (+1.4 s.e.) |" in line
