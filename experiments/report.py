@@ -336,7 +336,10 @@ def plot_curves(path, title, series):
 def plot_presets(path, title, series):
     """Mean ± s.e. of the return against env steps (left) and against train wall clock (right),
     both on log scales, one line per preset. Chunks in which no episode ended have no return and
-    leave gaps."""
+    leave gaps. Returns False, and writes nothing, when no series has a return at all (a log
+    axis over no points cannot be drawn)."""
+    if not any(_finite([r["episode_return_mean"] for r in rows]) for _, rows in series):
+        return False
     plt = _pyplot()
     fig, (by_steps, by_wall) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=100)
     for label, rows in series:
@@ -351,6 +354,7 @@ def plot_presets(path, title, series):
     fig.suptitle(title)
     fig.legend(loc="lower center", ncol=1, fontsize=7, frameon=False)
     _save(plt, fig, path, rect=(0, 0.05 + 0.05 * len(series), 1, 1))
+    return True
 
 
 # -- sections --------------------------------------------------------------------------------------
@@ -543,17 +547,22 @@ def section_sweep_preset(results, data, doc_dir):
     at its train wall time T (each run's chunks up to then)."""
     study = data.get("sweep_preset", {})
     lines, cards = header_lines(results, "sweep_preset", study, COMMANDS["sweep_preset"])
-    names = {"parallel": "default (`preset=parallel`: 2048 envs, 12 gradient steps at batch 1024)",
-             "sweep": "`preset=sweep` (2048 envs, 16 gradient steps at batch 128)"}
+    base = {"parallel": "default (`preset=parallel`)", "sweep": "`preset=sweep`"}
     trained_header = ["Task", "variant", "card", "runs", "env steps/run", "train wall s", "steps/s per run",
                       "aggregate env steps/s", "compile s"]
     budget_header = ["Task", "budget", "variant", "env steps/run by then", "return (whole training so far)",
                      "return (final 10% so far)", "final 10%: sweep - default"]
     trained, budgets, plots = [], [], []
     for task in TASKS:
-        present = {v: study[(task, v)] for v in names if (task, v) in study}
+        present = {v: study[(task, v)] for v in base if (task, v) in study}
         if not present:
             continue
+        names = dict(base)  # with the sizes each variant trained at, from its sidecar
+        for variant in present:
+            config = load_meta(results, "sweep_preset", task, variant).get("config")
+            if config:
+                names[variant] += (f": {config['num_envs']} envs, {config['grad_steps']} gradient steps at batch "
+                                   f"{config['policy_agent']['batch_size']}")
         for variant, rows in present.items():
             last = max(rows, key=lambda r: r["env_steps"])
             compile_s = last["compile_s"] if isinstance(last["compile_s"], float) else float("nan")
@@ -570,7 +579,7 @@ def section_sweep_preset(results, data, doc_dir):
             for label, column, limit in ((f"equal env steps: {int(steps):,}", "env_steps", steps),
                                          (f"equal wall clock: the default's T = {seconds:.1f} s", "wall_time", seconds)):
                 finals = {}
-                for variant in names:
+                for variant in base:
                     rows = present.get(variant)
                     done = [r for r in rows if r[column] <= limit] if rows else []
                     if not done:
@@ -584,10 +593,12 @@ def section_sweep_preset(results, data, doc_dir):
                                     difference(final, finals["parallel"]) if variant == "sweep" and "parallel" in finals
                                     else "–"])
         png = f"sweep_preset_{task}.png"
-        plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
-                     [(f"{names[v].split(' (')[0]}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
-                      for v, r in present.items()])
-        plots.append(f"![{task}: default vs preset=sweep](plots/{png})")
+        if plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
+                        [(f"{base[v].split(' (')[0]}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
+                         for v, r in present.items()]):
+            plots.append(f"![{task}: default vs preset=sweep](plots/{png})")
+        else:
+            plots.append(f"(`{task}`: no curve: no episode ended in any chunk)")
     note = ("Not in the paper. A sweep of many seeds in one vmapped program, as a researcher would run it on one "
             "card: the default preset for `--total-steps` env steps per run, and `preset=sweep` for "
             f"{studies.STEP_FACTORS[('sweep_preset', 'sweep')]:g}x as many (its 32-run aggregate was about 2.2x "
@@ -598,7 +609,7 @@ def section_sweep_preset(results, data, doc_dir):
             "10% of chunks, then mean ± s.e. across seeds; the last column is the sweep preset's final-10% "
             "return minus the default's, in units of their combined standard error.")
     if not trained:
-        trained = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in names.values()]
+        trained = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in base.values()]
         budgets = [[NOT_RUN] * len(budget_header)]
     return "\n".join(["## A 32-seed sweep: the default preset against `preset=sweep` at equal wall clock (not in the paper)",
                       "", *lines, "", note, "", bu.markdown_table(trained_header, trained), "",
@@ -668,8 +679,10 @@ def presets_plots(data, doc_dir):
         if (task, "relara") in table1:
             series.append(series_of("preset=parallel, Table 1", table1[(task, "relara")]))
         png = f"presets_{task}.png"
-        plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: presets", series)
-        lines.append(f"![{task} presets](plots/{png})")
+        if plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: presets", series):
+            lines.append(f"![{task} presets](plots/{png})")
+        else:
+            lines.append(f"(`{task}`: no curve: no episode ended in any chunk)")
     if lines:
         lines = ["Learning curves (mean ± s.e. across seeds) against env steps and against train wall clock:", "",
                  *lines, ""]

@@ -332,19 +332,27 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
     out = tmp_path / "results"
     (out / "sweep_preset").mkdir(parents=True)
 
-    def write(variant, chunks):  # chunks: (env_steps, wall_time, (return of run 0, return of run 1))
-        with (out / "sweep_preset" / f"ant_far__{variant}.csv").open("w", newline="") as f:
+    def write(variant, chunks, task="ant_far"):  # chunks: (env_steps, wall_time, (return of run 0, of run 1))
+        with (out / "sweep_preset" / f"{task}__{variant}.csv").open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
                         "aggregate_steps_per_s", "episode_return_mean", "compile_s", "card", "date"])
             for chunk, (steps, wall, returns) in enumerate(chunks):
                 for run, ret in enumerate(returns):
-                    w.writerow([variant, "ant_far", run, run, 0.2, chunk, steps, wall, 1000.0 * (chunk + 1),
-                                2000.0 * (chunk + 1), ret, 30.0, "test card", "2026-01-01 00:00 UTC"])
+                    w.writerow([variant, task, run, run, 0.2, chunk, steps, wall, 1000.0 * (chunk + 1),
+                                2000.0 * (chunk + 1), "" if ret != ret else ret, 30.0, "test card",
+                                "2026-01-01 00:00 UTC"])
 
     # the default: 2 chunks, T = 20 s; the sweep: 4 chunks of the same env steps, 8 s each
     write("parallel", [(100, 10.0, (1.0, 3.0)), (200, 20.0, (2.0, 4.0))])
     write("sweep", [(100, 8.0, (0.0, 2.0)), (200, 16.0, (2.0, 2.0)), (300, 24.0, (4.0, 6.0)), (400, 32.0, (5.0, 9.0))])
+    # the sweep's label states the sizes of its sidecar's config
+    (out / "sweep_preset" / "ant_far__sweep.json").write_text(json.dumps(
+        {"config": {"num_envs": 64, "grad_steps": 3, "policy_agent": {"batch_size": 32}}}))
+    # a task on which no episode ended: its rows say so, and it has no curve (a log axis over no points)
+    nan = float("nan")
+    write("parallel", [(100, 10.0, (nan, nan))], task="humanoid_keep")
+    write("sweep", [(100, 4.0, (nan, nan)), (200, 8.0, (nan, nan))], task="humanoid_keep")
     doc = tmp_path / "results.md"
     assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
     text = doc.read_text()
@@ -352,7 +360,7 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
             if line.startswith("| `ant_far`")]
     trained = [r for r in rows if len(r) == 9]
-    budgets = {(r[1].split(":")[0], r[2].split(" ")[0]): r[3:] for r in rows if len(r) == 7}
+    budgets = {(r[1].split(":")[0], r[2].split(":")[0].split(" ")[0]): r[3:] for r in rows if len(r) == 7}
     # what each trained: runs, env steps, train wall time, median steps/s (chunk 2 of 2; 3 of 4), compile
     assert [r[3:] for r in trained] == [["2", "200", "20.0", "2k", "4k", "30.0"],
                                         ["2", "400", "32.0", "3k", "6k", "30.0"]]
@@ -362,6 +370,11 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
     # equal wall clock (T = 20 s): the sweep's chunks that ended by 20 s are the same two
     assert budgets[("equal wall clock", "`preset=sweep`")] == ["200", "1.50 ± 0.50", "2.00 ± 0.00", "-1.00 (-1.0 s.e.)"]
     assert "equal wall clock: the default's T = 20.0 s" in section
+    assert "| `ant_far` | `preset=sweep`: 64 envs, 3 gradient steps at batch 32 | test card |" in section
+    assert "| `ant_far` | default (`preset=parallel`) | test card |" in section  # no sidecar: no sizes
+    assert "| `humanoid_keep` | equal env steps: 100 | `preset=sweep` | 100 | n/a (no episode ended) |" in section
+    assert "(`humanoid_keep`: no curve: no episode ended in any chunk)" in section
+    assert not (tmp_path / "plots" / "sweep_preset_humanoid_keep.png").exists()
     assert "![ant_far: default vs preset=sweep](plots/sweep_preset_ant_far.png)" in section
     png = tmp_path / "plots" / "sweep_preset_ant_far.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
