@@ -191,6 +191,12 @@ def _mean(xs):
     return sum(xs) / len(xs) if xs else float("nan")
 
 
+def median(xs):
+    """The median (upper, for an even count) of the finite values of `xs`; NaN when there are none."""
+    xs = sorted(_finite(xs))
+    return xs[len(xs) // 2] if xs else float("nan")
+
+
 def by_run(rows, beta=None):
     runs = defaultdict(list)
     for r in rows:
@@ -489,11 +495,11 @@ def _comparison(results, data, study, title, variants, note, extra=()):
                 continue
             s = run_stats(rows)
             last = max(rows, key=lambda r: r["env_steps"])
-            rates = _finite([r["steps_per_s"] for r in rows])
-            rate = sorted(rates)[len(rates) // 2] if rates else float("nan")
+            rate = median([r["steps_per_s"] for r in rows])
             # the program's aggregate (a merged program trains other variants' runs alongside)
-            aggregates = _finite([r.get("aggregate_steps_per_s", float("nan")) for r in rows])
-            aggregate = sorted(aggregates)[len(aggregates) // 2] if aggregates else rate * len(by_run(rows))
+            aggregate = median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])
+            if aggregate != aggregate:
+                aggregate = rate * len(by_run(rows))
             table.append([f"`{task}`", label, str(s[2]), fmt_task(task, s[0]), fmt_task(task, s[1]),
                           bu.fmt_rate(rate), bu.fmt_rate(aggregate), f"{last['compile_s']:.1f}"
                           if isinstance(last["compile_s"], float) and last["compile_s"] == last["compile_s"] else "–",
@@ -524,12 +530,6 @@ def section_batch(results, data, _doc_dir):
                        "The default preset against the candidates of docs/performance.md (section "
                        "\"Choosing the default preset\") that scale better over vmapped runs: does less work "
                        "per gradient step cost learning at equal env steps?")
-
-
-def median(xs):
-    """The median (upper, for an even count) of the finite values of `xs`; NaN when there are none."""
-    xs = sorted(_finite(xs))
-    return xs[len(xs) // 2] if xs else float("nan")
 
 
 def difference(a, b):
@@ -594,7 +594,7 @@ def section_sweep_preset(results, data, doc_dir):
                                     else "–"])
         png = f"sweep_preset_{task}.png"
         if plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
-                        [(f"{base[v].split(' (')[0]}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
+                        [(f"{base[v].replace('`', '')}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
                          for v, r in present.items()]):
             plots.append(f"![{task}: default vs preset=sweep](plots/{png})")
         else:
@@ -611,7 +611,8 @@ def section_sweep_preset(results, data, doc_dir):
     if not trained:
         trained = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in base.values()]
         budgets = [[NOT_RUN] * len(budget_header)]
-    return "\n".join(["## A 32-seed sweep: the default preset against `preset=sweep` at equal wall clock (not in the paper)",
+    seeds = studies.STUDY_SEEDS["sweep_preset"]
+    return "\n".join([f"## A {seeds}-seed sweep: the default preset against `preset=sweep` at equal wall clock (not in the paper)",
                       "", *lines, "", note, "", bu.markdown_table(trained_header, trained), "",
                       bu.markdown_table(budget_header, budgets), "",
                       *([("Learning curves (mean ± s.e. across seeds) against env steps and against train wall "
