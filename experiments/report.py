@@ -197,6 +197,11 @@ def median(xs):
     return xs[len(xs) // 2] if xs else float("nan")
 
 
+def fmt_seconds(value):
+    """A seconds cell: one decimal, or '–' where the CSV has none (an empty or non-finite cell)."""
+    return f"{value:.1f}" if isinstance(value, float) and math.isfinite(value) else "–"
+
+
 def by_run(rows, beta=None):
     runs = defaultdict(list)
     for r in rows:
@@ -363,6 +368,14 @@ def plot_presets(path, title, series):
     return True
 
 
+def presets_image(doc_dir, png, title, alt, task, series):
+    """The Markdown line of a `plot_presets` PNG under `<doc_dir>/plots/`, or, when no series has a
+    return, the line that says there is no curve."""
+    if plot_presets(os.path.join(doc_dir, "plots", png), title, series):
+        return f"![{alt}](plots/{png})"
+    return f"(`{task}`: no curve: no episode ended in any chunk)"
+
+
 # -- sections --------------------------------------------------------------------------------------
 
 
@@ -501,8 +514,7 @@ def _comparison(results, data, study, title, variants, note, extra=()):
             if aggregate != aggregate:
                 aggregate = rate * len(by_run(rows))
             table.append([f"`{task}`", label, str(s[2]), fmt_task(task, s[0]), fmt_task(task, s[1]),
-                          bu.fmt_rate(rate), bu.fmt_rate(aggregate), f"{last['compile_s']:.1f}"
-                          if isinstance(last["compile_s"], float) and last["compile_s"] == last["compile_s"] else "–",
+                          bu.fmt_rate(rate), bu.fmt_rate(aggregate), fmt_seconds(last["compile_s"]),
                           f"{last['wall_time']:.1f}"])
     if not table:
         table = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in variants.values()]
@@ -565,12 +577,11 @@ def section_sweep_preset(results, data, doc_dir):
                                    f"{config['policy_agent']['batch_size']}")
         for variant, rows in present.items():
             last = max(rows, key=lambda r: r["env_steps"])
-            compile_s = last["compile_s"] if isinstance(last["compile_s"], float) else float("nan")
             trained.append([f"`{task}`", names[variant], rows[0].get("card", ""), str(len(by_run(rows))),
                             f"{int(last['env_steps']):,}", f"{max(r['wall_time'] for r in rows):.1f}",
                             bu.fmt_rate(median([r["steps_per_s"] for r in rows])),
                             bu.fmt_rate(median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])),
-                            "–" if compile_s != compile_s else f"{compile_s:.1f}"])
+                            fmt_seconds(last["compile_s"])])
         default = present.get("parallel")
         if default is None:
             budgets.append([f"`{task}`", "the default's", NOT_RUN, NOT_RUN, NOT_RUN, NOT_RUN, "–"])
@@ -592,13 +603,11 @@ def section_sweep_preset(results, data, doc_dir):
                                     fmt_task(task, final),
                                     difference(final, finals["parallel"]) if variant == "sweep" and "parallel" in finals
                                     else "–"])
-        png = f"sweep_preset_{task}.png"
-        if plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
-                        [(f"{base[v].replace('`', '')}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
-                         for v, r in present.items()]):
-            plots.append(f"![{task}: default vs preset=sweep](plots/{png})")
-        else:
-            plots.append(f"(`{task}`: no curve: no episode ended in any chunk)")
+        plots.append(presets_image(doc_dir, f"sweep_preset_{task}.png",
+                                   f"{PAPER_NAMES.get(task, task)}: default vs preset=sweep",
+                                   f"{task}: default vs preset=sweep", task,
+                                   [(f"{base[v].replace('`', '')}, {len(by_run(r))} runs, {r[0].get('card', '')}", r)
+                                    for v, r in present.items()]))
     note = ("Not in the paper. A sweep of many seeds in one vmapped program, as a researcher would run it on one "
             "card: the default preset for `--total-steps` env steps per run, and `preset=sweep` for "
             f"{studies.STEP_FACTORS[('sweep_preset', 'sweep')]:g}x as many (its 32-run aggregate was about 2.2x "
@@ -679,11 +688,8 @@ def presets_plots(data, doc_dir):
             continue
         if (task, "relara") in table1:
             series.append(series_of("preset=parallel, Table 1", table1[(task, "relara")]))
-        png = f"presets_{task}.png"
-        if plot_presets(os.path.join(doc_dir, "plots", png), f"{PAPER_NAMES.get(task, task)}: presets", series):
-            lines.append(f"![{task} presets](plots/{png})")
-        else:
-            lines.append(f"(`{task}`: no curve: no episode ended in any chunk)")
+        lines.append(presets_image(doc_dir, f"presets_{task}.png", f"{PAPER_NAMES.get(task, task)}: presets",
+                                   f"{task} presets", task, series))
     if lines:
         lines = ["Learning curves (mean ± s.e. across seeds) against env steps and against train wall clock:", "",
                  *lines, ""]

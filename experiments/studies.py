@@ -144,7 +144,8 @@ def parse_args(argv=None):
     p.add_argument("--tasks", nargs="+", default=None, choices=TASKS,
                    help="default: every task (a study bound to some tasks, figure4, keeps only those)")
     p.add_argument("--seeds", type=int, default=None,
-                   help="seeds 0..N-1, vmapped in one program (default: 5; 32 for sweep_preset)")
+                   help="seeds 0..N-1, vmapped in one program (default: 5; "
+                        + "; ".join(f"{n} for {study}" for study, n in STUDY_SEEDS.items()) + ")")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
     p.add_argument("--preset", default="parallel", choices=presets(),
                    help="preset of every variant (the presets study runs both)")
