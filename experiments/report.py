@@ -97,7 +97,8 @@ COMMANDS = {
     "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
     "alpha": "python experiments/studies.py alpha --seeds 5 --total-steps 1e6",
     "batch": "python experiments/studies.py batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
-    "sweep_preset": "python experiments/studies.py sweep_preset --tasks ant_far ant_stand --seeds 32 --total-steps 1e6",
+    "sweep_preset": ("python experiments/studies.py sweep_preset --tasks ant_far ant_stand "
+                     f"--seeds {studies.STUDY_SEEDS['sweep_preset']} --total-steps 1e6"),
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
 # two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).

@@ -114,7 +114,9 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
 }
 # Studies that only make sense on some tasks (the default of --tasks for them).
 STUDY_TASKS = {"figure4": ("mountain_car",)}
-# Studies whose seeds default to other than --seeds' 5 (a sweep study is about many vmapped runs).
+# Seeds per variant when --seeds is not given, and the studies whose seeds default to other than that
+# (a sweep study is about many vmapped runs).
+DEFAULT_SEEDS = 5
 STUDY_SEEDS = {"sweep_preset": 32}
 # (study, variant) -> its env steps per run as a multiple of --total-steps.
 STEP_FACTORS = {("sweep_preset", "sweep"): 2.4}
@@ -144,7 +146,7 @@ def parse_args(argv=None):
     p.add_argument("--tasks", nargs="+", default=None, choices=TASKS,
                    help="default: every task (a study bound to some tasks, figure4, keeps only those)")
     p.add_argument("--seeds", type=int, default=None,
-                   help="seeds 0..N-1, vmapped in one program (default: 5; "
+                   help=f"seeds 0..N-1, vmapped in one program (default: {DEFAULT_SEEDS}; "
                         + "; ".join(f"{n} for {study}" for study, n in STUDY_SEEDS.items()) + ")")
     p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
     p.add_argument("--preset", default="parallel", choices=presets(),
@@ -173,7 +175,7 @@ def overrides_for(args, task: str, variant_overrides: list[str], study: str | No
     """The overrides of one variant on one task: its own, then the seeds, env steps and logging
     settings of the command (the seeds and the env-steps multiple of `study`/`variant`, when
     given: `STUDY_SEEDS`, `STEP_FACTORS`), then `--extra`."""
-    seeds = args.seeds if args.seeds is not None else STUDY_SEEDS.get(study, 5)
+    seeds = args.seeds if args.seeds is not None else STUDY_SEEDS.get(study, DEFAULT_SEEDS)
     total_steps = int(args.total_steps * STEP_FACTORS.get((study, variant), 1.0))
     has_preset = any(o.startswith("preset=") for o in variant_overrides)
     base = [f"env={task}"]
