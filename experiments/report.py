@@ -203,6 +203,16 @@ def fmt_seconds(value):
     return f"{value:.1f}" if isinstance(value, float) and math.isfinite(value) else "–"
 
 
+def aggregate_rate(rows):
+    """The median aggregate env steps/s of the program that trained `rows` (a merged program trains
+    other variants' runs alongside); for a CSV without that column, the median per-run rate times
+    these rows' runs."""
+    aggregate = median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])
+    if aggregate != aggregate:
+        aggregate = median([r["steps_per_s"] for r in rows]) * len(by_run(rows))
+    return aggregate
+
+
 def by_run(rows, beta=None):
     runs = defaultdict(list)
     for r in rows:
@@ -509,14 +519,9 @@ def _comparison(results, data, study, title, variants, note, extra=()):
                 continue
             s = run_stats(rows)
             last = max(rows, key=lambda r: r["env_steps"])
-            rate = median([r["steps_per_s"] for r in rows])
-            # the program's aggregate (a merged program trains other variants' runs alongside)
-            aggregate = median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])
-            if aggregate != aggregate:
-                aggregate = rate * len(by_run(rows))
             table.append([f"`{task}`", label, str(s[2]), fmt_task(task, s[0]), fmt_task(task, s[1]),
-                          bu.fmt_rate(rate), bu.fmt_rate(aggregate), fmt_seconds(last["compile_s"]),
-                          f"{last['wall_time']:.1f}"])
+                          bu.fmt_rate(median([r["steps_per_s"] for r in rows])), bu.fmt_rate(aggregate_rate(rows)),
+                          fmt_seconds(last["compile_s"]), f"{last['wall_time']:.1f}"])
     if not table:
         table = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in variants.values()]
     return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", *extra,
@@ -581,8 +586,7 @@ def section_sweep_preset(results, data, doc_dir):
             trained.append([f"`{task}`", names[variant], rows[0].get("card", ""), str(len(by_run(rows))),
                             f"{int(last['env_steps']):,}", f"{max(r['wall_time'] for r in rows):.1f}",
                             bu.fmt_rate(median([r["steps_per_s"] for r in rows])),
-                            bu.fmt_rate(median([r.get("aggregate_steps_per_s", float("nan")) for r in rows])),
-                            fmt_seconds(last["compile_s"])])
+                            bu.fmt_rate(aggregate_rate(rows)), fmt_seconds(last["compile_s"])])
         default = present.get("parallel")
         if default is None:
             budgets.append([f"`{task}`", "the default's", NOT_RUN, NOT_RUN, NOT_RUN, NOT_RUN, "–"])
