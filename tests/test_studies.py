@@ -387,3 +387,17 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
     line = next(x for x in text.splitlines() if x.startswith("| `ant_far` | equal wall clock") and "preset=sweep" in x)
     # runs (0, 2, 4) and (2, 2, 6): whole 2 and 3.33; final 10% = the last chunk: 4 and 6
     assert "| 300 | 2.67 ± 0.67 | 5.00 ± 1.00 | +2.00 (+1.4 s.e.) |" in line
+
+
+def test_aggregate_rate_reads_the_program_column_or_falls_back_to_rate_times_runs():
+    """The aggregate cell of both comparison tables: the program's median aggregate where the CSV has
+    it (a merged program's, larger than this variant's runs alone), else per-run rate x runs."""
+    report = _load("report")
+    with_column = [{"run": r, "steps_per_s": 100.0 + r, "aggregate_steps_per_s": a}
+                   for r, a in ((0, 900.0), (1, 1000.0), (2, 1100.0))]
+    assert report.aggregate_rate(with_column) == 1000.0
+    without = [{"run": r, "env_steps": e, "steps_per_s": s}
+               for r, e, s in ((0, 1, 100.0), (1, 1, 110.0), (0, 2, 120.0), (1, 2, 130.0))]
+    assert report.aggregate_rate(without) == 120.0 * 2  # upper median of the rates x 2 runs
+    blank = [dict(row, aggregate_steps_per_s=float("nan")) for row in without]
+    assert report.aggregate_rate(blank) == 240.0
