@@ -355,6 +355,30 @@ def plot_curves(path, title, series):
     _save(plt, fig, path)
 
 
+def tick_label(x):
+    """A log axis's tick as a short number: 200k, 1.5M, 20."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if x >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
+def _log_x(ax):
+    """A log x axis, set after its curves are drawn, with labelled ticks at 1, 2 and 5 of each
+    decade (at 1 alone over more than about 2.5 decades) and unlabelled minor ticks. Matplotlib's
+    default labels the minor ticks of an axis that spans under about a decade, in scientific
+    notation, and they overlap."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    ax.set_xscale("log")
+    low, high = ax.get_xlim()  # read on the log scale, so both are positive
+    subs = (1, 2, 5) if high <= 300 * low else (1,)  # over 2.5 decades, 1-2-5 labels crowd
+    axis = ax.xaxis
+    axis.set_major_locator(LogLocator(base=10, subs=subs))
+    axis.set_major_formatter(FuncFormatter(lambda x, _: tick_label(x)))
+    axis.set_minor_formatter(NullFormatter())
+
+
 def plot_presets(path, title, series):
     """Mean ± s.e. of the return against env steps (left) and against train wall clock (right),
     both on log scales, one line per preset. Chunks in which no episode ended have no return and
@@ -372,7 +396,7 @@ def plot_presets(path, title, series):
     by_steps.set_xlabel("env steps per run (log scale)")
     by_wall.set_xlabel("train wall clock, s (log scale; compare one card)")
     for ax in (by_steps, by_wall):
-        ax.set_xscale("log")
+        _log_x(ax)
     fig.suptitle(title)
     fig.legend(loc="lower center", ncol=1, fontsize=7, frameon=False)
     _save(plt, fig, path, rect=(0, 0.05 + 0.05 * len(series), 1, 1))

@@ -401,3 +401,28 @@ def test_aggregate_rate_reads_the_program_column_or_falls_back_to_rate_times_run
     assert report.aggregate_rate(without) == 120.0 * 2  # upper median of the rates x 2 runs
     blank = [dict(row, aggregate_steps_per_s=float("nan")) for row in without]
     assert report.aggregate_rate(blank) == 240.0
+
+
+def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelled(tmp_path):
+    """The presets plots' log axes: an axis under a decade wide (the wall clock of a 70 s run) gets
+    labelled 1-2-5 ticks and no minor labels, which matplotlib's default draws on top of each
+    other; a wider axis gets labels at the decades only."""
+    report = _load("report")
+    assert [report.tick_label(x) for x in (0.5, 20, 1000, 2e5, 1.5e6)] == ["0.5", "20", "1k", "200k", "1.5M"]
+    plt = report._pyplot()
+    fig, (narrow, wide) = plt.subplots(1, 2)
+    narrow.plot([3.0, 70.0], [0, 1])
+    wide.plot([2e3, 1e6], [0, 1])
+    for ax in (narrow, wide):
+        report._log_x(ax)
+    fig.canvas.draw()
+
+    def labels(ax, which):
+        ticks = ax.xaxis.get_minorticklabels() if which == "minor" else ax.xaxis.get_majorticklabels()
+        low, high = ax.get_xlim()
+        return [t.get_text() for t in ticks if t.get_text() and low <= t.get_position()[0] <= high]
+
+    assert labels(narrow, "major") == ["5", "10", "20", "50"]
+    assert labels(wide, "major") == ["10k", "100k", "1M"]
+    assert labels(narrow, "minor") == labels(wide, "minor") == []
+    plt.close(fig)
