@@ -366,7 +366,7 @@ def tick_label(x):
 def _log_x(ax):
     """A log x axis, set after its curves are drawn, with labelled ticks at 1, 2 and 5 of each
     decade (at 1 alone over more than about 2.5 decades) and unlabelled minor ticks. Matplotlib's
-    default labels the minor ticks of an axis that spans under about a decade, in scientific
+    default labels the minor ticks of an axis that spans about a decade or less, in scientific
     notation, and they overlap."""
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 

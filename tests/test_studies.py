@@ -403,10 +403,10 @@ def test_aggregate_rate_reads_the_program_column_or_falls_back_to_rate_times_run
     assert report.aggregate_rate(blank) == 240.0
 
 
-def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelled(tmp_path):
-    """The presets plots' log axes: an axis under a decade wide (the wall clock of a 70 s run) gets
+def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelled():
+    """The presets plots' log axes: an axis about a decade wide (the wall clock of a 70 s run) gets
     labelled 1-2-5 ticks and no minor labels, which matplotlib's default draws on top of each
-    other; a wider axis gets labels at the decades only."""
+    other; an axis wider than 2.5 decades gets labels at the decades only."""
     report = _load("report")
     assert [report.tick_label(x) for x in (0.5, 20, 1000, 2e5, 1.5e6)] == ["0.5", "20", "1k", "200k", "1.5M"]
     plt = report._pyplot()
