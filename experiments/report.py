@@ -355,19 +355,11 @@ def plot_curves(path, title, series):
     _save(plt, fig, path)
 
 
-def tick_label(x):
-    """A log axis's tick as a short number: 200k, 1.5M, 20."""
-    for scale, suffix in ((1e6, "M"), (1e3, "k")):
-        if x >= scale:
-            return f"{x / scale:g}{suffix}"
-    return f"{x:g}"
-
-
 def _log_x(ax):
-    """A log x axis, set after its curves are drawn, with labelled ticks at 1, 2 and 5 of each
-    decade (at 1 alone over more than about 2.5 decades) and unlabelled minor ticks. Matplotlib's
-    default labels the minor ticks of an axis that spans about a decade or less, in scientific
-    notation, and they overlap."""
+    """A log x axis, set after its curves are drawn: ticks at 1, 2 and 5 of each decade (at 1 alone
+    over more than about 2.5 decades), written as the tables write rates (200k, 1M, 20), and
+    unlabelled minor ticks. Matplotlib's default labels the minor ticks of an axis that spans about
+    a decade or less, in scientific notation, and they overlap."""
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     ax.set_xscale("log")
@@ -375,7 +367,7 @@ def _log_x(ax):
     subs = (1, 2, 5) if high <= 300 * low else (1,)  # over 2.5 decades, 1-2-5 labels crowd
     axis = ax.xaxis
     axis.set_major_locator(LogLocator(base=10, subs=subs))
-    axis.set_major_formatter(FuncFormatter(lambda x, _: tick_label(x)))
+    axis.set_major_formatter(FuncFormatter(lambda x, _: bu.fmt_rate(x)))
     axis.set_minor_formatter(NullFormatter())
 
 

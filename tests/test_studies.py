@@ -408,7 +408,7 @@ def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelle
     labelled 1-2-5 ticks and no minor labels, which matplotlib's default draws on top of each
     other; an axis wider than 2.5 decades gets labels at the decades only."""
     report = _load("report")
-    assert [report.tick_label(x) for x in (0.5, 20, 1000, 2e5, 1.5e6)] == ["0.5", "20", "1k", "200k", "1.5M"]
+    assert [report.bu.fmt_rate(x) for x in (0.5, 20, 1000, 2e5, 1.5e6)] == ["0.5", "20", "1k", "200k", "1.5M"]
     plt = report._pyplot()
     fig, (narrow, wide) = plt.subplots(1, 2)
     narrow.plot([3.0, 70.0], [0, 1])
