@@ -175,10 +175,12 @@ class CompileAhead:
         self.pool.shutdown(wait=wait, cancel_futures=True)
 
 
-def compile_trainer(config, check_memory: bool = False):
+def compile_trainer(config, check_memory: bool = False, compiler_options: dict | None = None):
     """(trainer, compiled chunk, compile seconds) of `config`'s algorithm, compiled for a fresh
     state (`runner.lower_chunk`), what `runner.train(config, trainer=, compiled=)` accepts.
-    With `check_memory`, buffers that cannot fit on the device are refused before compiling."""
+    With `check_memory`, buffers that cannot fit on the device are refused before compiling.
+    `compiler_options` are XLA options for this compile only (`Lowered.compile(compiler_options=)`),
+    so programs compiled with and without them can be timed in one process."""
     import jax
 
     from relara_jax import runner
@@ -188,8 +190,39 @@ def compile_trainer(config, check_memory: bool = False):
     if check_memory:
         runner.check_memory(trainer, jax.devices()[:1])
     t0 = time.perf_counter()
-    compiled = runner.lower_chunk(trainer).compile()
+    compiled = runner.lower_chunk(trainer).compile(compiler_options=compiler_options or None)
     return trainer, compiled, time.perf_counter() - t0
+
+
+def parse_compiler_options(text: str) -> dict[str, bool | int | str]:
+    """`"xla_a=true xla_b=4 xla_c=FUSION,CUBLAS"` as XLA compile options: true/false become bools,
+    integers ints, anything else stays a string. Raises ValueError on an item without `=`."""
+    options: dict[str, bool | int | str] = {}
+    for item in text.split():
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"XLA option {item!r} is not NAME=VALUE (e.g. xla_gpu_enable_triton_gemm=false)")
+        if value.lower() in ("true", "false"):
+            options[name] = value.lower() == "true"
+        elif re.fullmatch(r"-?\d+", value):
+            options[name] = int(value)
+        else:
+            options[name] = value
+    if not options:
+        raise ValueError("an empty set of XLA options")
+    return options
+
+
+def check_compiler_options(options: dict) -> None:
+    """Compiles a tiny function with `options`, so that a misspelt option name fails in a second
+    with XLA's own message ("No such compile option: ..."), before any trainer compiles."""
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        jax.jit(lambda x: x @ x).lower(jnp.ones((2, 2))).compile(compiler_options=options)
+    except Exception as error:
+        raise ValueError(f"XLA rejects the options {options}: {str(error).splitlines()[0]}") from None
 
 
 class TraceCounter:

@@ -11,6 +11,13 @@ Every figure is measured in this one run, next to its baseline (raw physics step
 same batch, one run vs many). Timed chunks are warmed up (the first chunk pays for the
 compile and the burn-in) and the median of `--repeats` chunks is reported. Writes the
 `train` and `preset` sections of docs/performance.md.
+
+`--xla-options 'NAME=VALUE ...'` (repeatable) times the default preset's programs compiled with
+other XLA options, per compile (`Lowered.compile(compiler_options=)`), beside the same programs
+with XLA's defaults in the same process: for example
+
+    python experiments/bench_train.py --runs 1,32 --paper-runs '' --grid '' --precisions '' \
+        --xla-options 'xla_gpu_enable_triton_gemm=false' --section train-xla
 """
 
 from __future__ import annotations
@@ -51,6 +58,9 @@ def parse_args(argv=None):
                    help="vmapped run counts at which every grid point is timed (comma-separated, e.g. 1,32)")
     p.add_argument("--precisions", type=_names, default="tensorfloat32", help="extra matmul precisions to time (comma-separated)")
     p.add_argument("--dtypes", type=_names, default="", help="compute dtypes to time besides float32 (comma-separated: bfloat16)")
+    p.add_argument("--xla-options", action="append", default=[], metavar="'NAME=VALUE ...'",
+                   help="a set of XLA compile options (space-separated) to time the default preset with, at 1 run "
+                        "and at the largest --runs, beside the same programs with XLA's defaults; repeat for more sets")
     p.add_argument("--section", default="train", help="the section of --doc to write (another name keeps the train section)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke test")
     p.add_argument("--time-budget", type=float, default=480.0)
@@ -65,6 +75,7 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    option_sets = [(text.strip(), bu.parse_compiler_options(text)) for text in args.xla_options]
     import jax
 
     if args.cache_dir:
@@ -75,6 +86,8 @@ def main(argv=None):
     from relara_jax.cli import compose
     from relara_jax.relara import run_keys
 
+    for _, options in option_sets:  # a misspelt option fails here, before any trainer compiles
+        bu.check_compiler_options(options)
     start = time.perf_counter()
     results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "configs": []}
 
@@ -93,19 +106,19 @@ def main(argv=None):
         items += [f"{key}={value}" for key, value in (sizes or {}).items()]
         return compose(items)
 
-    plan: list[tuple[str, object]] = []  # (label, config) in timing order, compiled ahead in threads
+    plan: list[tuple[str, object, dict]] = []  # (label, config, XLA options) in timing order, compiled ahead
     ahead = None  # the CompileAhead of the plan, made once the plan is complete
 
-    def plan_trainer(label, config):
-        plan.append((label, config))
+    def plan_trainer(label, config, options=None):
+        plan.append((label, config, options or {}))
 
     def time_trainer(index):
         """The compiled chunk of plan[index]: one warm-up chunk, then the median of `repeats` chunks."""
-        label, config = plan[index]
+        label, config, options = plan[index]
         entry = {"label": label, "num_envs": config.num_envs, "grad_steps": config.grad_steps,
                  "batch": config.policy_agent.batch_size, "runs": config.num_runs,
                  "reward_agent": config.reward_agent.enabled, "matmul_precision": config.matmul_precision,
-                 "compute_dtype": config.compute_dtype}
+                 "compute_dtype": config.compute_dtype, "xla_options": options}
         if over_budget():
             entry["error"] = "skipped: time budget"
             results["configs"].append(entry)
@@ -186,6 +199,13 @@ def main(argv=None):
             label = f"{parallel_label(runs)}, compute_dtype={dtype}"
             plan_trainer(label, config_for("parallel", runs, compute_dtype=dtype))
             dtype_pairs.append((runs, dtype, label, parallel_label(runs)))
+    # 2d. XLA OPTIONS: the same float32 programs compiled with other XLA options
+    option_rows = []  # (runs, option text, label, the label of the same runs with XLA's defaults)
+    for text, options in option_sets:
+        for runs in sorted({1, max(args.runs)}):
+            label = f"{parallel_label(runs)}, XLA {text}"
+            plan_trainer(label, config_for("parallel", runs), options)
+            option_rows.append((runs, text, label, parallel_label(runs)))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
     paper_overrides = {"chunk_steps": 40 if args.quick else 2000, "policy_agent.burn_in": 100, "reward_agent.burn_in": 50}
     for runs in args.paper_runs:
@@ -208,7 +228,8 @@ def main(argv=None):
     results["physics_same_batch"] = physics
     print(json.dumps({"physics": physics}), flush=True)
     time_trainer_entries = []
-    ahead = bu.CompileAhead([functools.partial(bu.compile_trainer, config) for _, config in plan], args.compile_workers)
+    ahead = bu.CompileAhead([functools.partial(bu.compile_trainer, config, compiler_options=options)
+                             for _, config, options in plan], args.compile_workers)
     if not args.overlap:
         ahead.prefetch(len(plan))
         ahead.wait_all()
@@ -258,6 +279,18 @@ def main(argv=None):
                 f"{n_runs(runs)} with compute_dtype={dtype}: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
                 f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs in float32, "
                 f"{e['aggregate_steps_per_s'] / one:.1f}× one float32 run.")
+    option_lines = []
+    for runs, text, label, base_label in option_rows:
+        e, base = by_label.get(label), by_label.get(base_label)
+        own_one = by_label.get(f"{parallel_label(1)}, XLA {text}")
+        if e and base and one:
+            line = (f"{n_runs(runs)} with XLA `{text}`: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
+                    f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs with XLA's defaults")
+            if runs != 1:
+                line += f", {e['aggregate_steps_per_s'] / one:.1f}× one run with XLA's defaults"
+                if own_one:
+                    line += f", {e['aggregate_steps_per_s'] / own_one['aggregate_steps_per_s']:.1f}× one run with these options"
+            option_lines.append(line + ".")
     grid_lines = []
     for point in grid_points:
         base = by_label.get(grid_label(point, 1))
@@ -282,6 +315,7 @@ def main(argv=None):
         f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
         "",
         *([" ".join(dtype_lines), ""] if dtype_lines else []),
+        *([" ".join(option_lines), ""] if option_lines else []),
         *(["Grid points, vmapped runs against one run of the same point: " + " ".join(grid_lines), ""]
           if grid_lines else []),
         f"Compilation: {ahead.workers} programs compile at once in threads"
