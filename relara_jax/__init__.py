@@ -1,3 +1,30 @@
 """relara-jax: ReLara (Ma et al., ICML 2024) trained end to end inside XLA."""
 
 __version__ = "0.1.0"
+
+# mujoco.mjx prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." to
+# stdout when it is imported without its optional Warp backend. This package steps MJX's JAX
+# backend only, so those two lines say nothing about it, and in front of a command-line error
+# they read as the error. They are dropped here, where every module of the package (and brax,
+# which imports mujoco.mjx) is first imported; anything else mujoco.mjx prints is passed on.
+_WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def _import_mjx_quietly() -> None:
+    import contextlib
+    import io
+    import sys
+
+    if "mujoco.mjx" in sys.modules:
+        return
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(captured):
+            import mujoco.mjx  # noqa: F401
+    finally:
+        kept = [line for line in captured.getvalue().splitlines() if not line.startswith(_WARP_NOTICES)]
+        if kept:
+            print("\n".join(kept))
+
+
+_import_mjx_quietly()

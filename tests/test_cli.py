@@ -98,6 +98,8 @@ def test_cli_error_is_one_line_without_traceback(tmp_path):
     assert result.returncode == 2
     assert "Traceback" not in result.stderr and "valid choices" in result.stderr
     assert len([line for line in result.stderr.splitlines() if line.startswith("error:")]) == 1
+    # mujoco.mjx's notices that its optional Warp backend is missing are not printed before it
+    assert "Failed to import" not in result.stdout + result.stderr and result.stdout.strip() == ""
 
 
 @pytest.mark.parametrize("env", ["mountain_car", "ant_far"])
