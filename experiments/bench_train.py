@@ -75,7 +75,10 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
-    option_sets = [(text.strip(), bu.parse_compiler_options(text)) for text in args.xla_options]
+    try:
+        option_sets = [(text.strip(), bu.parse_compiler_options(text)) for text in args.xla_options]
+    except ValueError as error:
+        raise SystemExit(f"error: --xla-options: {error}") from None
     import jax
 
     if args.cache_dir:
@@ -87,7 +90,10 @@ def main(argv=None):
     from relara_jax.relara import run_keys
 
     for _, options in option_sets:  # a misspelt option fails here, before any trainer compiles
-        bu.check_compiler_options(options)
+        try:
+            bu.check_compiler_options(options)
+        except ValueError as error:
+            raise SystemExit(f"error: --xla-options: {error}") from None
     start = time.perf_counter()
     results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "configs": []}
 

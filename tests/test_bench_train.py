@@ -62,6 +62,11 @@ def test_compiler_options_parse_to_typed_values_and_misspelt_names_fail_before_c
     bu.check_compiler_options({"xla_gpu_enable_triton_gemm": False})  # a real name passes on any backend
     with pytest.raises(ValueError, match="No such compile option"):
         bu.check_compiler_options({"xla_gpu_enable_trition_gemm": False})
+    # the script says it in one line, before any trainer compiles (the physics is timed first)
+    bt = load("bench_train")
+    for bad in ("xla_gpu_enable_trition_gemm=false", "xla_gpu_enable_triton_gemm"):
+        with pytest.raises(SystemExit, match="^error: --xla-options: "):
+            bt.main(["--quick", "--xla-options", bad, "--doc", "/nonexistent/performance.md"])
 
 
 @pytest.mark.slow
