@@ -75,10 +75,6 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
-    try:
-        option_sets = [(text.strip(), bu.parse_compiler_options(text)) for text in args.xla_options]
-    except ValueError as error:
-        raise SystemExit(f"error: --xla-options: {error}") from None
     import jax
 
     if args.cache_dir:
@@ -89,11 +85,14 @@ def main(argv=None):
     from relara_jax.cli import compose
     from relara_jax.relara import run_keys
 
-    for _, options in option_sets:  # a misspelt option fails here, before any trainer compiles
-        try:
+    option_sets = []  # (text, options); a malformed or misspelt set fails here, before any trainer compiles
+    try:
+        for text in args.xla_options:
+            options = bu.parse_compiler_options(text)
             bu.check_compiler_options(options)
-        except ValueError as error:
-            raise SystemExit(f"error: --xla-options: {error}") from None
+            option_sets.append((text.strip(), options))
+    except ValueError as error:
+        raise SystemExit(f"error: --xla-options: {error}") from None
     start = time.perf_counter()
     results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "configs": []}
 
@@ -181,6 +180,10 @@ def main(argv=None):
         """The label of the float32 default-preset program of `runs` vmapped runs."""
         return f"parallel, {n_runs(runs)}"
 
+    def option_label(runs, text):
+        """The label of that program compiled with the XLA option set `text`."""
+        return f"{parallel_label(runs)}, XLA {text}"
+
     # 1. THE DEFAULT PRESET: one run, collection alone, SAC alone (physics alone is timed below)
     default = config_for("parallel", 1)
     results["default"] = {"num_envs": default.num_envs, "grad_steps": default.grad_steps,
@@ -209,7 +212,7 @@ def main(argv=None):
     option_rows = []  # (runs, option text, label, the label of the same runs with XLA's defaults)
     for text, options in option_sets:
         for runs in sorted({1, max(args.runs)}):
-            label = f"{parallel_label(runs)}, XLA {text}"
+            label = option_label(runs, text)
             plan_trainer(label, config_for("parallel", runs), options)
             option_rows.append((runs, text, label, parallel_label(runs)))
     # 3. PRESET=PAPER: one env, one update per env step (burn-in shortened for timing only)
@@ -288,7 +291,7 @@ def main(argv=None):
     option_lines = []
     for runs, text, label, base_label in option_rows:
         e, base = by_label.get(label), by_label.get(base_label)
-        own_one = by_label.get(f"{parallel_label(1)}, XLA {text}")
+        own_one = by_label.get(option_label(1, text))
         if e and base and one:
             line = (f"{n_runs(runs)} with XLA `{text}`: {bu.fmt_rate(e['aggregate_steps_per_s'])} aggregate env steps/s, "
                     f"{e['aggregate_steps_per_s'] / base['aggregate_steps_per_s']:.2f}× the same runs with XLA's defaults")
