@@ -127,6 +127,32 @@ def time_jitted(fn: Callable[..., Any], *args: Any, warmup: int = 2, repeats: in
     return time_calls(fn, *args, warmup=warmup, repeats=repeats)[0]
 
 
+def time_training_physics(env_name: str, num_envs: int, steps: int = 100, repeats: int = 3) -> dict[str, float]:
+    """Raw physics of `env_name` with the training wrappers at batch `num_envs`: a jitted scan of
+    `steps` steps under uniform random actions, warmed up twice, the median of `repeats` calls."""
+    import jax
+    import jax.numpy as jnp
+
+    from relara_jax import envs
+
+    task = envs.make(env_name)
+    env = envs.wrap_for_training(task, task.config.episode_length, num_envs)
+    low, high = (jnp.asarray(b) for b in task.action_bounds)
+
+    @jax.jit
+    def rollout(state, key):
+        def body(carry, k):
+            action = jax.random.uniform(k, (num_envs, task.action_size), minval=low, maxval=high)
+            return env.step(carry, action), None
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[0]
+
+    state = env.reset(jax.random.PRNGKey(0))
+    timing, _ = time_calls(lambda s: (rollout(s, jax.random.PRNGKey(1)),), state, warmup=2, repeats=repeats, carry=True)
+    return {"num_envs": num_envs, "ms_per_step": timing.median_s / steps * 1e3,
+            "steps_per_s": num_envs * steps / timing.median_s}
+
+
 class CompileAhead:
     """Runs a list of compile jobs (zero-argument callables) in a thread pool, ahead of use.
 

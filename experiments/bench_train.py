@@ -79,9 +79,7 @@ def main(argv=None):
 
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-    import jax.numpy as jnp
 
-    from relara_jax import envs
     from relara_jax.cli import compose
     from relara_jax.relara import run_keys
 
@@ -149,25 +147,6 @@ def main(argv=None):
                 json.dump(results, f, indent=2)
         return entry
 
-    def time_physics(num_envs, steps=100):
-        task = envs.make(args.env)
-        env = envs.wrap_for_training(task, task.config.episode_length, num_envs)
-        low, high = (jnp.asarray(b) for b in task.action_bounds)
-
-        @jax.jit
-        def rollout(state, key):
-            def body(carry, k):
-                action = jax.random.uniform(k, (num_envs, task.action_size), minval=low, maxval=high)
-                return env.step(carry, action), None
-
-            return jax.lax.scan(body, state, jax.random.split(key, steps))[0]
-
-        state = env.reset(jax.random.PRNGKey(0))
-        timing, _ = bu.time_calls(lambda s: (rollout(s, jax.random.PRNGKey(1)),), state, warmup=2,
-                                  repeats=args.repeats, carry=True)
-        return {"num_envs": num_envs, "ms_per_step": timing.median_s / steps * 1e3,
-                "steps_per_s": num_envs * steps / timing.median_s}
-
     # The plan, in timing order. Every program is compiled ahead in `--compile-workers` threads.
     def n_runs(runs):
         return "1 run" if runs == 1 else f"{runs} runs"
@@ -233,7 +212,7 @@ def main(argv=None):
     # autotuning) runs beside a timed chunk. With --overlap, later programs compile while
     # earlier ones are timed: faster, but the timings are perturbed (measured: raw physics
     # 3.33 ms per step beside compiles against 2.04 ms alone, H200).
-    physics = time_physics(default.num_envs, steps=10 if args.quick else 100)
+    physics = bu.time_training_physics(args.env, default.num_envs, 10 if args.quick else 100, args.repeats)
     results["physics_same_batch"] = physics
     print(json.dumps({"physics": physics}), flush=True)
     time_trainer_entries = []
