@@ -17,7 +17,7 @@ is traced (nothing in the package changes):
   ReLU or residual add, so the trunks' matmuls keep their shapes and everything element-wise in
   the trunks (forward and backward) is gone. The output layers, losses and targets are unchanged;
 - `no Adam`: both agents' Adam steps are plain `params - lr * grads` (the optimiser's element-wise
-  passes over 2.5M parameters per run and gradient step are gone);
+  passes over each run's 1.54M trained parameters (on ant_far) per gradient step are gone);
 - `matmul-only trunks and no Adam`: both.
 
 The variants learn nothing useful (a trunk without ReLU is linear); only their speed is read.
