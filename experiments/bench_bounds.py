@@ -183,14 +183,7 @@ def main(argv=None):
     results["physics"] = physics
     print(json.dumps({"physics": physics}), flush=True)
 
-    def compile_job(lowered):
-        def job():
-            t0 = time.perf_counter()
-            return lowered.compile(), time.perf_counter() - t0
-
-        return job
-
-    ahead = bu.CompileAhead([compile_job(item[4]) for item in plan], args.compile_workers)
+    ahead = bu.CompileAhead([item[4].compile for item in plan], args.compile_workers)  # it times each job
     ahead.prefetch(len(plan))
     ahead.wait_all()
     results["compile_wall_s"] = time.perf_counter() - start
@@ -198,7 +191,7 @@ def main(argv=None):
         row = {"variant": variant, "runs": runs, "num_envs": config.num_envs, "grad_steps": config.grad_steps,
                "batch": config.policy_agent.batch_size}
         try:
-            (compiled, compile_s), _ = ahead.get(index)
+            compiled, compile_s = ahead.get(index)
             row["compile_s"] = compile_s
             with swapped(variant):
                 state = trainer.init(*run_keys(config))
