@@ -73,41 +73,27 @@ def parse_args(argv=None):
 
 
 def matmul_only_modules():
-    """Trunks with the real ones' constructors and matmul shapes, and nothing else: each hidden
-    layer is `x @ W` (no bias, no ReLU, no residual add)."""
-    from collections.abc import Sequence
-
+    """Trunks with the real ones' fields (they subclass them) and matmul shapes, and nothing
+    else: each hidden layer is `x @ W` (no bias, no ReLU, no residual add)."""
     import flax.linen as nn
-    import jax.numpy as jnp
 
     from relara_jax import networks
 
-    class MatmulDense(nn.Module):
-        features: int
-        dtype: jnp.dtype = jnp.float32
-
+    class MatmulDense(networks.TorchDense):
         @nn.compact
         def __call__(self, x):
             fan_in = x.shape[-1]
             kernel = self.param("kernel", networks._torch_uniform(fan_in), (fan_in, self.features))
             return x.astype(self.dtype) @ kernel.astype(self.dtype)
 
-    class MatmulOnlyMLPTrunk(nn.Module):
-        hidden: Sequence[int] = (256, 256)
-        dtype: jnp.dtype = jnp.float32
-
+    class MatmulOnlyMLPTrunk(networks.MLPTrunk):
         @nn.compact
         def __call__(self, x):
             for width in self.hidden:
                 x = MatmulDense(width, self.dtype)(x)
             return x
 
-    class MatmulOnlyResidualTrunk(nn.Module):
-        width: int = 256
-        blocks: int = 3
-        out: int = 128
-        dtype: jnp.dtype = jnp.float32
-
+    class MatmulOnlyResidualTrunk(networks.ResidualTrunk):
         @nn.compact
         def __call__(self, x):
             x = MatmulDense(self.width, self.dtype)(x)
