@@ -35,6 +35,11 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+# The trainer sizes of a script's `--quick` (a CPU smoke test): tiny, but every update runs.
+QUICK_SIZES = ["num_envs=4", "grad_steps=2", "chunk_steps=40", "policy_agent.batch_size=16",
+               "reward_agent.batch_size=16", "policy_agent.buffer_size=400", "reward_agent.buffer_size=400",
+               "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
+
 
 def display_command(script: str, argv: Sequence[str], repo: str) -> str:
     """`python <script> <argv>` as run, with paths outside `repo` reduced to `<dir>/<last part>`."""

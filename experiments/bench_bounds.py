@@ -145,9 +145,7 @@ def main(argv=None):
     def config_for(variant, runs):
         items = [f"env={args.env}", "progress=false", "tensorboard=false", f"seed={list(range(runs))}"]
         if args.quick:
-            items += ["num_envs=4", "grad_steps=2", "chunk_steps=40", "policy_agent.batch_size=16",
-                      "reward_agent.batch_size=16", "policy_agent.buffer_size=400", "reward_agent.buffer_size=400",
-                      "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
+            items += bu.QUICK_SIZES
         if variant == "collection only":
             items += ["policy_agent.burn_in=1000000000", "reward_agent.burn_in=1000000000"]
         return compose(items)

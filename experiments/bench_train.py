@@ -103,9 +103,7 @@ def main(argv=None):
         for key, value in overrides.items():
             items.append(f"{key}={value}")
         if args.quick:
-            items += ["num_envs=4", "grad_steps=2", "chunk_steps=40", "policy_agent.batch_size=16",
-                      "reward_agent.batch_size=16", "policy_agent.buffer_size=400", "reward_agent.buffer_size=400",
-                      "policy_agent.burn_in=8", "reward_agent.burn_in=4"]
+            items += bu.QUICK_SIZES
         items += [f"{key}={value}" for key, value in (sizes or {}).items()]
         return compose(items)
 
