@@ -14,9 +14,16 @@ from typing import Any
 
 from relara_jax.config import ConfigError, TrainConfig
 
+HELP_FLAGS = ("-h", "--help")
+
 
 def compose(overrides: Sequence[str]) -> TrainConfig:
     """Composes the config with Hydra's override grammar and validates it. Raises ConfigError."""
+    return TrainConfig.from_dict(_compose_dict(overrides))
+
+
+def _compose_dict(overrides: Sequence[str]) -> dict:
+    """The composed config as plain containers, before validation. Raises ConfigError."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
@@ -30,7 +37,28 @@ def compose(overrides: Sequence[str]) -> TrainConfig:
             cfg = hydra_compose(config_name="config", overrides=_task_overrides(overrides))
     except (HydraException, OmegaConfBaseException) as error:
         raise ConfigError(_hydra_message(error, overrides)) from None
-    return TrainConfig.from_dict(OmegaConf.to_container(cfg, resolve=True))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def train_usage(doc: str, overrides: Sequence[str]) -> str:
+    """`train --help`: the command's docstring, the config groups' choices and the composed config
+    (the defaults, or what the other arguments compose to), every key of which is an override."""
+    import yaml
+
+    from relara_jax import envs
+    from relara_jax.conf import presets
+
+    config = _compose_dict(overrides)
+    composed = "the defaults" if not overrides else "with " + " ".join(overrides)
+    return "\n".join([
+        "usage: " + doc.strip(), "",
+        "config groups:",
+        f"  env=          {', '.join(envs.names())}",
+        f"  preset=       {', '.join(presets())}",
+        "  reward_agent= on, off", "",
+        f"the composed config ({composed}); set any key as key=value, nested ones as group.key=value:",
+        yaml.safe_dump(config, sort_keys=False, default_flow_style=None).rstrip(),
+    ])
 
 
 def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
@@ -120,10 +148,14 @@ def split_resume(argv: Sequence[str]) -> tuple[str | None, list[str]]:
     return run_dir, rest
 
 
-def run_cli(main, argv: Sequence[str] | None = None) -> int:
-    """Runs `main(argv)`, printing a ConfigError as one line (no traceback) with exit code 2."""
+def run_cli(main, argv: Sequence[str] | None = None, usage=None) -> int:
+    """Runs `main(argv)`, printing a ConfigError as one line (no traceback) with exit code 2.
+    With `-h` or `--help` among the arguments it prints `usage(the other arguments)` instead."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        if usage is not None and any(a in HELP_FLAGS for a in argv):
+            print(usage([a for a in argv if a not in HELP_FLAGS]))
+            return 0
         return main(argv) or 0
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)

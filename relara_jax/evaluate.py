@@ -582,6 +582,10 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def usage(_other_args: list[str]) -> str:
+    return "usage: " + __doc__.strip()
+
+
 if __name__ == "__main__":
     if _wants_render(sys.argv[1:]):
         from relara_jax.render import choose_gl_backend
@@ -589,4 +593,4 @@ if __name__ == "__main__":
         choose_gl_backend()  # relara_jax.cli imports mujoco (through relara_jax.config)
     from relara_jax.cli import exit_cli, run_cli
 
-    exit_cli(run_cli(main))
+    exit_cli(run_cli(main, usage=usage))

@@ -24,7 +24,15 @@ import os
 import shlex
 import sys
 
-from relara_jax.cli import compose, exit_cli, parse_key_values, run_cli, setup_compilation_cache, split_resume
+from relara_jax.cli import (
+    compose,
+    exit_cli,
+    parse_key_values,
+    run_cli,
+    setup_compilation_cache,
+    split_resume,
+    train_usage,
+)
 
 DEBUG_NAN_ENV = "RELARA_JAX_DEBUG_NAN_AT_CHUNK"  # test hook: see relara_jax.runner
 
@@ -95,5 +103,9 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def usage(overrides: list[str]) -> str:
+    return train_usage(__doc__, overrides)
+
+
 if __name__ == "__main__":
-    exit_cli(run_cli(main))
+    exit_cli(run_cli(main, usage=usage))

@@ -102,6 +102,27 @@ def test_cli_error_is_one_line_without_traceback(tmp_path):
     assert "Failed to import" not in result.stdout + result.stderr and result.stdout.strip() == ""
 
 
+def test_help_prints_the_groups_and_the_composed_config_without_training(capsys):
+    from relara_jax import cli, envs, evaluate, train
+
+    def must_not_run(argv):
+        raise AssertionError(f"main ran with {argv}")
+
+    assert cli.run_cli(must_not_run, ["--help"], usage=train.usage) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: ") and "resume=<run_dir>" in text
+    assert all(name in text for name in envs.names()) and "parallel, paper, sweep" not in text
+    assert f"num_envs: {compose([]).num_envs}" in text and "batch_size:" in text
+    # the other arguments compose: help shows that config, and bad ones are refused as without -h
+    assert cli.run_cli(must_not_run, ["preset=paper", "env=mountain_car", "-h"], usage=train.usage) == 0
+    text = capsys.readouterr().out
+    assert "num_envs: 1\n" in text and "name: mountain_car" in text and "with preset=paper env=mountain_car" in text
+    assert cli.run_cli(must_not_run, ["env=nowhere", "--help"], usage=train.usage) == 2
+    assert "valid choices: ant_stand" in capsys.readouterr().err
+    assert cli.run_cli(must_not_run, ["--help"], usage=evaluate.usage) == 0
+    assert "reward_map=true" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("env", ["mountain_car", "ant_far"])
 def test_cli_smoke_run_writes_its_run_directory(tmp_path, env):
     result = run_cli([f"env={env}", "seed=[0,1]", "run_name=smoke", "checkpoint_every=0", *TINY], tmp_path)
