@@ -755,7 +755,8 @@ def section_alpha(results, data, _doc_dir):
                   for v in ("sac", "relara", "relara_ra_no_entropy")]
         row.append(" / ".join("–" if a != a else f"{a:.3g}" for a in alphas))
         table.append(row)
-    note = ("Not in the paper. The default preset makes about 5,950 gradient steps per agent in 1M env steps; "
+    note = ("Not in the paper. The default preset makes about 5,950 gradient steps per agent in a run of "
+            "1,024,000 env steps; "
             "an Adam step moves log α by about the learning rate, so at the paper's `alpha_lr` 1e-4 α can fall "
             "only from 1 to about 0.55 (measured: 0.59 at 1M env steps in the CLI run of `ant_far`), and the "
             "entropy bonus outweighs sparse rewards of at most 1 per step. This study trains the SAC-family "
