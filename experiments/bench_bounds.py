@@ -1,7 +1,7 @@
 """How fast the default preset's vmapped runs could be if parts of the learning cost nothing:
 measured upper bounds for hand-written fused kernels, on one GPU.
 
-    python experiments/bench_bounds.py --json $OUT/bench_bounds.json
+    python experiments/bench_bounds.py --json <dir>/bench_bounds.json
 
 The 32-run program spends about half its kernel time outside the matmuls (docs/performance.md,
 "Where an iteration's time goes"): bias adds, ReLUs, residual adds, their gradients, the bias

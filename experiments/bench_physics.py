@@ -31,7 +31,7 @@ Work is ordered by importance and stops at `--time-budget` seconds, marking the 
 "skipped: time budget".
 
     python experiments/bench_physics.py --json runs/bench_physics.json
-    python experiments/bench_physics.py --quick --doc /tmp/perf.md    # CPU smoke test
+    python experiments/bench_physics.py --quick --doc quick.md    # CPU smoke test
 """
 
 from __future__ import annotations

@@ -107,7 +107,7 @@ def section(results_dir: str) -> str:
                                  "wall s", "aggregate env steps/s", "scaling efficiency", "per-run results vs 1 device"],
                                 rows or [["–"] * 11]), ""]
     if all(e["devices"] == 1 for e in entries):
-        lines += ["**2, 4 and 8 GPUs: not measured** (no machine with several GPUs was lent so far); the 1-device "
+        lines += ["**2, 4 and 8 GPUs: not measured** (no machine with several GPUs was available so far); the 1-device "
                   "row is the baseline they will be divided by.", ""]
     return "\n".join(lines)
 

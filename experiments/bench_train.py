@@ -3,14 +3,14 @@ vmapped runs, `preset=paper`, and the grid that chose the default preset (each g
 the `--grid-runs` vmapped run counts, so a candidate preset's one-run speed and its scaling come
 from the same run).
 
-    python experiments/bench_train.py --json $OUT/bench_train.json
+    python experiments/bench_train.py --json <dir>/bench_train.json
 
 Physics is timed first; then every program compiles in `--compile-workers` threads, and the
 timing starts when all are compiled (`--overlap` times while later ones compile: faster, noisier).
 Every figure is measured in this one run, next to its baseline (raw physics steps/s at the
 same batch, one run vs many). Timed chunks are warmed up (the first chunk pays for the
-compile and the burn-in) and the median of `--repeats` chunks is reported. Writes the
-`train` and `preset` sections of docs/performance.md.
+compile and the burn-in) and the median of `--repeats` chunks is reported. Writes the section
+of docs/performance.md that `--section` names (default `train`).
 
 `--xla-options 'NAME=VALUE ...'` (repeatable) times the default preset's programs compiled with
 other XLA options, per compile (`Lowered.compile(compiler_options=)`), beside the same programs

@@ -2,7 +2,7 @@
 preset at 1 and at 32 vmapped runs, summarised by kernel on the device.
 
     python experiments/profile_train.py                      # ant_far, runs 1 and 32
-    python experiments/profile_train.py --runs 32 --iterations 3 --traces $OUT/traces
+    python experiments/profile_train.py --runs 32 --iterations 3 --traces <dir>/traces
 
 For each run count: the chunk is compiled for a short chunk (`--iterations` iterations; every
 count compiles at once, in threads), two chunks run to pass the burn-in and warm up (the
