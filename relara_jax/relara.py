@@ -411,8 +411,11 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         return agent, metrics
 
     def shaping_weight(hyper: Hyper, env_steps):
-        """β inside the run's shaping window (Table 3), else 0."""
-        on = (env_steps >= hyper.shaping_from) & (env_steps < hyper.shaping_until)
+        """β inside the run's shaping window (Table 3), else 0. An update belongs to the env step
+        whose transition was stored last, index `env_steps - 1` (Algorithm 1 updates after each
+        step), so the updates after step `half - 1` are still the first half's."""
+        step = env_steps - 1
+        on = (step >= hyper.shaping_from) & (step < hyper.shaping_until)
         return hyper.beta * on.astype(jnp.float32)
 
     def update_policy_agent(run: RunState, batch, update_index, env_steps, key):
