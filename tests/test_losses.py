@@ -67,7 +67,11 @@ def test_log_std_is_squashed_into_its_range():
     nets = policy_agent_networks(OBS, [-1.0], [1.0])
     actor_params, _ = nets.init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (8, OBS))
-    for raw, expected in ((50.0, LOG_STD_MAX), (-50.0, LOG_STD_MIN), (0.0, -1.5)):
+    # interior points pin the formula -5 + 0.5·(2 - (-5))·(tanh(raw) + 1) (NumPy float64), not only its
+    # range and midpoint: -5 + 7·sigmoid(raw) has the same limits and midpoint but differs here
+    interior = [(raw, -5.0 + 0.5 * (2.0 - (-5.0)) * (np.tanh(np.float64(raw)) + 1.0))  # the spec's numbers
+                for raw in (0.5, -1.3, 2.2)]
+    for raw, expected in ((50.0, LOG_STD_MAX), (-50.0, LOG_STD_MIN), (0.0, -1.5), *interior):
         params = jax.tree.map(lambda x: x, actor_params)
         head = params["params"]["log_std"]
         params["params"]["log_std"] = {"kernel": jnp.zeros_like(head["kernel"]), "bias": jnp.full_like(head["bias"], raw)}
@@ -176,6 +180,30 @@ def test_reward_critic_loss_by_hand(setup, reward_input):
     np.testing.assert_allclose(float(loss), np.sum(np.mean((q - target) ** 2, -1)), rtol=1e-5)
 
 
+def np_actor_loss(actor, critic, obs, eps, low, high, alpha):
+    """mean(α·log π(a|s) - min Q(s, a)) of the linear probes, a the reparameterised sample, in NumPy float64."""
+    action, logp = np_sample(actor, obs, eps, low, high)
+    return np.mean(alpha * logp - np.min(np_q(critic, obs, action), 0))
+
+
+def assert_grad_matches_finite_differences(grad, np_loss, params, h=1e-6):
+    """Every entry of `grad` (jax.grad of the loss, float32) against central differences of the
+    NumPy float64 mirror `np_loss(params)`: no JAX arithmetic in the reference."""
+    leaves, treedef = jax.tree_util.tree_flatten(f64(params))
+    grads = [np.asarray(g, np.float64) for g in jax.tree_util.tree_leaves(grad)]
+    assert [g.shape for g in grads] == [x.shape for x in leaves]
+    for i, leaf in enumerate(leaves):
+        numeric = np.zeros_like(leaf)
+        for index in np.ndindex(leaf.shape):
+            plus, minus = [x.copy() for x in leaves], [x.copy() for x in leaves]
+            plus[i][index] += h
+            minus[i][index] -= h
+            numeric[index] = (np_loss(jax.tree_util.tree_unflatten(treedef, plus))
+                              - np_loss(jax.tree_util.tree_unflatten(treedef, minus))) / (2 * h)
+        assert np.max(np.abs(numeric)) > 1e-3  # a leaf the loss really depends on
+        np.testing.assert_allclose(grads[i], numeric, rtol=1e-3, atol=1e-4)
+
+
 def test_actor_and_alpha_losses_by_hand(setup):
     s = setup
     losses = make_losses(s["policy"], s["reward"], reward_input="sa")
@@ -186,6 +214,10 @@ def test_actor_and_alpha_losses_by_hand(setup):
     action, logp = np_sample(s["pa_actor"], b["obs"], eps, LOW, HIGH)
     expected = np.mean(alpha * logp - np.min(np_q(s["pa_critic"], b["obs"], action), 0))
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    # the actor's gradient flows through the reparameterised action into Q, not only through log π
+    grad = jax.grad(lambda p: losses.policy_actor(p, s["pa_critic"], alpha, s["batch"], key)[0])(s["pa_actor"])
+    assert_grad_matches_finite_differences(
+        grad, lambda p: np_actor_loss(p, f64(s["pa_critic"]), b["obs"], eps, LOW, HIGH, alpha), s["pa_actor"])
 
     log_alpha, target_entropy = jnp.float32(np.log(0.25)), -float(ACT)
     alpha_loss, _ = losses.alpha(log_alpha, metrics["log_prob"], target_entropy)
@@ -206,6 +238,10 @@ def test_reward_actor_sees_state_and_action(setup):
     eps = np.asarray(jax.random.normal(key, (B, 1)), np.float64)
     r, logp = np_sample(s["ra_actor"], o, eps, np.array([-1.0]), np.array([1.0]))
     np.testing.assert_allclose(float(loss), np.mean(0.1 * logp - np.min(np_q(s["ra_critic"], o, r), 0)), rtol=1e-5)
+    grad = jax.grad(lambda p: losses.reward_actor(p, s["ra_critic"], 0.1, s["batch"], key)[0])(s["ra_actor"])
+    one = (np.array([-1.0]), np.array([1.0]))
+    assert_grad_matches_finite_differences(
+        grad, lambda p: np_actor_loss(p, f64(s["ra_critic"]), o, eps, *one, 0.1), s["ra_actor"])
 
 
 def test_np_mirror_is_faithful(setup):

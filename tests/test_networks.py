@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from relara_jax.networks import ResidualBlock, policy_agent_networks, reward_agent_networks
 
@@ -14,9 +15,20 @@ def shapes(params):
     }
 
 
-def test_policy_agent_is_a_256_256_mlp_with_twin_critics():
+@pytest.fixture(scope="module")
+def pa():  # initialising is the slow part (seconds): done once for the shape and forward tests
     nets = policy_agent_networks(29, -np.ones(8), np.ones(8))
-    actor, critic = nets.init(jax.random.PRNGKey(0))
+    return (nets, *nets.init(jax.random.PRNGKey(0)))
+
+
+@pytest.fixture(scope="module")
+def ra():
+    nets = reward_agent_networks(29 + 8)
+    return (nets, *nets.init(jax.random.PRNGKey(1)))
+
+
+def test_policy_agent_is_a_256_256_mlp_with_twin_critics(pa):
+    nets, actor, critic = pa
     kernels = sorted(s for n, s in shapes(actor).items() if n.endswith("kernel"))
     assert kernels == sorted([(29, 256), (256, 256), (256, 8), (256, 8)])
     critic_kernels = sorted(s for n, s in shapes(critic).items() if n.endswith("kernel"))
@@ -25,9 +37,8 @@ def test_policy_agent_is_a_256_256_mlp_with_twin_critics():
     assert q.shape == (2, 5) and not np.allclose(q[0], q[1])  # two independently initialised critics
 
 
-def test_reward_agent_has_three_residual_blocks_and_a_128_layer():
-    nets = reward_agent_networks(29 + 8)
-    actor, critic = nets.init(jax.random.PRNGKey(1))
+def test_reward_agent_has_three_residual_blocks_and_a_128_layer(ra):
+    nets, actor, critic = ra
     kernels = [s for n, s in shapes(actor).items() if n.endswith("kernel")]
     assert sorted(kernels) == sorted([(37, 256)] + [(256, 256)] * 6 + [(256, 128), (128, 1), (128, 1)])
     critic_kernels = [s for n, s in shapes(critic).items() if n.endswith("kernel")]
@@ -116,3 +127,87 @@ def test_critics_trace_without_making_module_classes_so_threads_can_trace_at_onc
     with ThreadPoolExecutor(8) as pool:
         assert sorted(pool.map(trace, range(32))) == list(range(32))
     assert set(QNetwork.__subclasses__()) <= classes  # no class made while tracing
+
+
+# -- whole forward passes against NumPy float64 (spec "Two agents") ----------------------------
+def _np(tree):
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
+
+
+def _dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def _relu(x):
+    return np.maximum(x, 0.0)
+
+
+def np_residual_trunk(p, x, relu_first=False, skip=True, relu_last=True):
+    """Linear(in, 256) with no activation, 3 blocks y = relu(fc2(relu(fc1(x))) + x), Linear(256, 128) + ReLU.
+    The switches write out the plausible mistakes, to check that the comparison can tell them apart."""
+    x = _dense(p["TorchDense_0"], x)
+    x = _relu(x) if relu_first else x
+    for i in range(3):
+        block = p[f"ResidualBlock_{i}"]
+        x = _relu(_dense(block["fc2"], _relu(_dense(block["fc1"], x))) + (x if skip else 0.0))
+    x = _dense(p["TorchDense_1"], x)
+    return _relu(x) if relu_last else x
+
+
+def np_mlp_trunk(p, x, layers=2):
+    for i in range(layers):
+        x = _relu(_dense(p[f"TorchDense_{i}"], x))
+    return x
+
+
+def np_heads(p, h):
+    mean, raw = _dense(p["mean"], h), _dense(p["log_std"], h)
+    return mean, -5.0 + 0.5 * (2.0 - (-5.0)) * (np.tanh(raw) + 1.0)
+
+
+def np_twin_q(p, trunk_name, trunk, obs, action):
+    x = np.concatenate([obs, action], -1)
+    one = lambda k: jax.tree.map(lambda leaf: leaf[k], p)  # noqa: E731 -- critic k of the vmapped pair
+    return np.stack([_dense(one(k)["VmapQNetwork_0"]["TorchDense_0"], trunk(one(k)[trunk_name], x))[:, 0] for k in (0, 1)])
+
+
+TOL = dict(rtol=1e-4, atol=1e-5)
+
+
+def assert_forward_matches(nets, actor, critic, obs, second_input, trunk, trunk_name):
+    """The actor's mean and squashed log-std and the twin critics on (obs, second_input) equal the
+    NumPy float64 forward with `trunk`; returns the expected mean and the critics' output."""
+    a, c = _np(actor)["params"], _np(critic)["params"]
+    mean, log_std = nets.actor.apply(actor, jnp.asarray(obs, jnp.float32))
+    expected_mean, expected_log_std = np_heads(a, trunk(a["trunk"], obs))
+    np.testing.assert_allclose(np.asarray(mean), expected_mean, **TOL)
+    np.testing.assert_allclose(np.asarray(log_std), expected_log_std, **TOL)
+    q = nets.critic.apply(critic, jnp.asarray(obs, jnp.float32), jnp.asarray(second_input, jnp.float32))
+    np.testing.assert_allclose(np.asarray(q), np_twin_q(c, trunk_name, trunk, obs, second_input), **TOL)
+    return expected_mean, np.asarray(q)
+
+
+def test_reward_agent_forward_matches_numpy_float64(ra):
+    nets, actor, critic = ra
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(12), (16, 37)), np.float64) * 2.0
+    suggestion = np.linspace(-1.0, 1.0, 16)[:, None]
+    a, c = _np(actor)["params"], _np(critic)["params"]
+    expected_mean, q = assert_forward_matches(nets, actor, critic, obs, suggestion, np_residual_trunk, "ResidualTrunk_0")
+
+    # the comparison can tell the architecture from its plausible mistakes (far beyond the tolerance)
+    for mistake in (dict(relu_first=True), dict(skip=False), dict(relu_last=False)):
+        wrong_mean, _ = np_heads(a, np_residual_trunk(a["trunk"], obs, **mistake))
+        wrong_q = np_twin_q(c, "ResidualTrunk_0", lambda p, x, m=mistake: np_residual_trunk(p, x, **m), obs, suggestion)
+        assert np.max(np.abs(wrong_mean - expected_mean)) > 1e-3, mistake
+        assert np.max(np.abs(wrong_q - np.asarray(q))) > 1e-3, mistake
+
+
+def test_policy_agent_forward_matches_numpy_float64(pa):
+    nets, actor, critic = pa
+    low, high = -np.ones(8), np.ones(8)
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(14), (16, 29)), np.float64) * 2.0
+    action = np.asarray(jax.random.uniform(jax.random.PRNGKey(15), (16, 8), minval=-1.0, maxval=1.0), np.float64)
+    expected_mean, _ = assert_forward_matches(nets, actor, critic, obs, action, np_mlp_trunk, "MLPTrunk_0")
+    # and the deterministic action is tanh(mean) rescaled to the bounds
+    np.testing.assert_allclose(np.asarray(nets.mode(actor, jnp.asarray(obs, jnp.float32))),
+                               np.tanh(expected_mean) * (high - low) / 2 + (high + low) / 2, **TOL)
