@@ -103,8 +103,10 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def usage(overrides: list[str]) -> str:
-    return train_usage(__doc__, overrides)
+def usage(argv: list[str]) -> str:
+    """`--help`: with `resume=`, the other arguments are the changes to a stored config, not overrides."""
+    _, rest = split_resume(argv)
+    return train_usage(__doc__, [] if len(rest) < len(argv) else rest)
 
 
 if __name__ == "__main__":

@@ -117,6 +117,8 @@ def test_help_prints_the_groups_and_the_composed_config_without_training(capsys)
     assert cli.run_cli(must_not_run, ["preset=paper", "env=mountain_car", "-h"], usage=train.usage) == 0
     text = capsys.readouterr().out
     assert "num_envs: 1\n" in text and "name: mountain_car" in text and "with preset=paper env=mountain_car" in text
+    assert cli.run_cli(must_not_run, ["resume=runs/x", "total_steps=2e6", "--help"], usage=train.usage) == 0
+    assert "the composed config (the defaults)" in capsys.readouterr().out
     assert cli.run_cli(must_not_run, ["env=nowhere", "--help"], usage=train.usage) == 2
     assert "valid choices: ant_stand" in capsys.readouterr().err
     assert cli.run_cli(must_not_run, ["--help"], usage=evaluate.usage) == 0
