@@ -94,6 +94,17 @@ class TwoStateProbe(ProbeTask):
         return state.replace(reward=one, done=state.obs[0], info={**state.info, "success": one})
 
 
+def constant_heads(actor_params, **biases):
+    """A copy of an actor's parameters with each named head (`mean`, `log_std`) made constant:
+    kernel 0 and the given bias, so the head gives that value at every input."""
+    params = jax.tree.map(np.array, actor_params)
+    for name, bias in biases.items():
+        head = params["params"][name]
+        head["kernel"] = np.zeros_like(head["kernel"])
+        head["bias"] = np.full_like(head["bias"], bias)
+    return params
+
+
 def keys_of(key, n):
     return list(jax.random.split(key, n))
 

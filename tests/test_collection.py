@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _probes import constant_heads
 from test_trainer import tiny
 
 from relara_jax import envs
@@ -31,7 +32,8 @@ CHANGES = dict(
     policy_agent=dict(burn_in=200, hidden=(64, 64)),
     reward_agent=dict(burn_in=250, width=64, blocks=1),
 )
-BIG_MEAN, BIG_NEGATIVE_LOG_STD = 15.0, -20.0  # heads of a (nearly) deterministic actor: tanh(15) = 1
+# heads of a (nearly) deterministic actor: its samples are tanh(~15) = 1 (std e^-5) wherever it is asked
+DETERMINISTIC = dict(mean=15.0, log_std=-20.0)
 
 
 def config_of(policy_agent=None, reward_agent=None):
@@ -45,17 +47,6 @@ def run_chunks(trainer, state):
         state, summary = trainer.chunk(state)
         summaries.append(jax.device_get(summary))
     return jax.device_get(state), summaries
-
-
-def deterministic(actor_params):
-    """The actor with zero head kernels, mean bias BIG_MEAN and log-std bias BIG_NEGATIVE_LOG_STD:
-    its samples are tanh(~15) = 1 (std e^-5) wherever it is asked."""
-    p = actor_params["params"]
-    heads = {
-        name: {"kernel": jnp.zeros_like(p[name]["kernel"]), "bias": jnp.full_like(p[name]["bias"], bias)}
-        for name, bias in (("mean", BIG_MEAN), ("log_std", BIG_NEGATIVE_LOG_STD))
-    }
-    return {**actor_params, "params": {**p, **heads}}
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +67,10 @@ def nearly_deterministic(trainer):
     state = trainer.init(*run_keys(trainer.config))
     runs = state.runs
     runs = runs.replace(
-        policy_agent=runs.policy_agent.replace(actor_params=deterministic(runs.policy_agent.actor_params)),
-        reward_agent=runs.reward_agent.replace(actor_params=deterministic(runs.reward_agent.actor_params)),
+        policy_agent=runs.policy_agent.replace(actor_params=constant_heads(runs.policy_agent.actor_params,
+                                                                           **DETERMINISTIC)),
+        reward_agent=runs.reward_agent.replace(actor_params=constant_heads(runs.reward_agent.actor_params,
+                                                                           **DETERMINISTIC)),
     )
     return run_chunks(trainer, state.replace(runs=runs))
 
@@ -234,7 +227,7 @@ def test_burn_in_acts_and_suggests_uniformly(trainer, nearly_deterministic, natu
 
 
 # -- 5. the R(s) variant --------------------------------------------------------------------------
-def test_reward_agent_on_the_state_alone_trains(trainer):
+def test_reward_agent_on_the_state_alone_trains(natural):
     # the burn-ins' roles swapped: here the reward agent's is the multiple of num_envs
     config = config_of(policy_agent=dict(burn_in=204), reward_agent=dict(input="s", burn_in=240))
     r_s = make_train(config)
@@ -244,7 +237,7 @@ def test_reward_agent_on_the_state_alone_trains(trainer):
     # R(s): the actor reads s, the critic concat(s, r_S); R(s, a) reads s and a
     assert agent.actor_params["params"]["trunk"]["TorchDense_0"]["kernel"].shape[-2] == obs_size
     assert agent.critic_params["params"]["ResidualTrunk_0"]["TorchDense_0"]["kernel"].shape[-2] == obs_size + 1
-    sa = trainer.init(*run_keys(trainer.config)).runs.reward_agent
+    sa = natural[0].runs.reward_agent  # the R(s, a) run of the other tests
     assert sa.actor_params["params"]["trunk"]["TorchDense_0"]["kernel"].shape[-2] == obs_size + action_size
     assert sa.critic_params["params"]["ResidualTrunk_0"]["TorchDense_0"]["kernel"].shape[-2] == obs_size + action_size + 1
     # the suggestion the policy agent's target samples ignores the action

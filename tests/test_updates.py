@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import ProbeTask
+from _probes import ProbeTask, constant_heads
+from test_trainer import leaves
 
 from relara_jax.config import TrainConfig
 from relara_jax.networks import LOG_STD_MAX, LOG_STD_MIN
@@ -61,25 +62,12 @@ def step(trainer, state):
     return host(new), jax.device_get(summary)
 
 
-def leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
-
-
 def changed(a, b):
     return any(not np.array_equal(x, y) for x, y in zip(leaves(a), leaves(b), strict=True))
 
 
 def count(opt_state):
     return int(np.asarray(opt_state.count)[0])  # optax ScaleByAdamState.count of run 0
-
-
-def set_layer(agent, layer, bias):
-    """The agent's actor with head `layer` ("mean" or "log_std") made constant: kernel 0, `bias`."""
-    params = jax.tree.map(np.array, agent.actor_params)
-    head = params["params"][layer]
-    head["kernel"] = np.zeros_like(head["kernel"])
-    head["bias"] = np.full_like(head["bias"], bias)
-    return agent.replace(actor_params=params)
 
 
 def raw_for_log_std(log_std):
@@ -196,7 +184,8 @@ def test_alpha_moves_towards_the_default_target_entropy(schedule, agent, target,
     assert index == 0 and count(before.alpha_opt_state) == 0
     dims = -target if agent == "policy_agent" else 1.0  # -|A| over |A| dimensions; the RA has one
     log_std = log_std_for_entropy((target + offset) / dims)
-    agent_state = set_layer(set_layer(before, "mean", 0.0), "log_std", raw_for_log_std(log_std))
+    agent_state = before.replace(actor_params=constant_heads(before.actor_params, mean=0.0,
+                                                             log_std=raw_for_log_std(log_std)))
     state = whole.replace(runs=whole.runs.replace(**{agent: agent_state}))
     after, summary = step(trainer, state)
     moved = float(getattr(after.runs, agent).log_alpha[0]) - float(before.log_alpha[0])
@@ -250,7 +239,8 @@ def test_reward_agent_entropy_off_has_alpha_zero_while_the_policy_agent_tunes(en
 
 def constant_suggestion(state, mean_bias):
     """The reward agent's actor made to suggest tanh(mean_bias) everywhere, with log σ = −5."""
-    ra = set_layer(set_layer(state.runs.reward_agent, "mean", mean_bias), "log_std", -10.0)
+    ra = state.runs.reward_agent
+    ra = ra.replace(actor_params=constant_heads(ra.actor_params, mean=mean_bias, log_std=-10.0))
     return state.replace(runs=state.runs.replace(reward_agent=ra))
 
 
