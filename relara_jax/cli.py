@@ -46,7 +46,7 @@ def train_usage(doc: str, overrides: Sequence[str]) -> str:
     import yaml
 
     from relara_jax import envs
-    from relara_jax.conf import presets
+    from relara_jax.conf import choices
 
     config = _compose_dict(overrides)
     composed = "the defaults" if not overrides else "with " + " ".join(overrides)
@@ -54,8 +54,8 @@ def train_usage(doc: str, overrides: Sequence[str]) -> str:
         "usage: " + doc.strip(), "",
         "config groups:",
         f"  env=          {', '.join(envs.names())}",
-        f"  preset=       {', '.join(presets())}",
-        "  reward_agent= on, off", "",
+        f"  preset=       {', '.join(choices('preset'))}",
+        f"  reward_agent= {', '.join(choices('reward_agent'))}", "",
         f"the composed config ({composed}); set any key as key=value, nested ones as group.key=value:",
         yaml.safe_dump(config, sort_keys=False, default_flow_style=None).rstrip(),
     ])

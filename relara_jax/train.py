@@ -105,8 +105,8 @@ def main(argv: list[str]) -> int:
 
 def usage(argv: list[str]) -> str:
     """`--help`: with `resume=`, the other arguments are the changes to a stored config, not overrides."""
-    _, rest = split_resume(argv)
-    return train_usage(__doc__, [] if len(rest) < len(argv) else rest)
+    run_dir, rest = split_resume(argv)
+    return train_usage(__doc__, [] if run_dir else rest)
 
 
 if __name__ == "__main__":

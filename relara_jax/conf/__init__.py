@@ -3,7 +3,12 @@
 import importlib.resources
 
 
-def presets() -> list[str]:
-    """The names of the preset group (`preset=<name>`), one per `preset/<name>.yaml`."""
-    return sorted(p.name.removesuffix(".yaml") for p in importlib.resources.files(__name__ + ".preset").iterdir()
+def choices(group: str) -> list[str]:
+    """The names of a config group (`<group>=<name>`), one per `<group>/<name>.yaml`."""
+    return sorted(p.name.removesuffix(".yaml") for p in importlib.resources.files(f"{__name__}.{group}").iterdir()
                   if p.name.endswith(".yaml"))
+
+
+def presets() -> list[str]:
+    """The names of the preset group (`preset=<name>`)."""
+    return choices("preset")
