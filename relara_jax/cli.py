@@ -72,7 +72,9 @@ def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
 
         return f"unknown preset; valid choices: {', '.join(presets())}"
     if "Could not find 'reward_agent/" in str(error):
-        return "reward_agent must be on or off (or set reward_agent.<key>=...)"
+        from relara_jax.conf import choices
+
+        return f"unknown reward_agent; valid choices: {', '.join(choices('reward_agent'))} (or set reward_agent.<key>=...)"
     if "not in struct" in str(error) or "Could not override" in str(error):
         import dataclasses
         import re
