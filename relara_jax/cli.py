@@ -67,14 +67,11 @@ def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
     text = str(error).strip().splitlines()[0]
     if "Could not find 'env/" in str(error) or "In 'config': Could not find 'env" in str(error):
         return f"unknown env in {list(overrides)}; valid choices: {', '.join(envs.names())}"
-    if "Could not find 'preset/" in str(error):
-        from relara_jax.conf import presets
+    for group, hint in (("preset", ""), ("reward_agent", " (or set reward_agent.<key>=...)")):
+        if f"Could not find '{group}/" in str(error):
+            from relara_jax.conf import choices
 
-        return f"unknown preset; valid choices: {', '.join(presets())}"
-    if "Could not find 'reward_agent/" in str(error):
-        from relara_jax.conf import choices
-
-        return f"unknown reward_agent; valid choices: {', '.join(choices('reward_agent'))} (or set reward_agent.<key>=...)"
+            return f"unknown {group}; valid choices: {', '.join(choices(group))}{hint}"
     if "not in struct" in str(error) or "Could not override" in str(error):
         import dataclasses
         import re
