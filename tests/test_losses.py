@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import linear_agent, np_actor, np_q, np_sample
+from _probes import constant_heads, linear_agent, np_actor, np_q, np_sample
 
 from relara_jax.losses import discount_mask, make_losses, reward_agent_obs
 from relara_jax.networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussian
@@ -72,10 +72,7 @@ def test_log_std_is_squashed_into_its_range():
     interior = [(raw, -5.0 + 0.5 * (2.0 - (-5.0)) * (np.tanh(np.float64(raw)) + 1.0))  # the spec's numbers
                 for raw in (0.5, -1.3, 2.2)]
     for raw, expected in ((50.0, LOG_STD_MAX), (-50.0, LOG_STD_MIN), (0.0, -1.5), *interior):
-        params = jax.tree.map(lambda x: x, actor_params)
-        head = params["params"]["log_std"]
-        params["params"]["log_std"] = {"kernel": jnp.zeros_like(head["kernel"]), "bias": jnp.full_like(head["bias"], raw)}
-        _, log_std = nets.actor.apply(params, obs)
+        _, log_std = nets.actor.apply(constant_heads(actor_params, log_std=raw), obs)
         np.testing.assert_allclose(np.asarray(log_std), expected, atol=1e-5)
     _, log_std0 = nets.actor.apply(jax.tree.map(jnp.zeros_like, actor_params), jnp.ones((1, OBS)))
     np.testing.assert_allclose(np.asarray(log_std0), -1.5, atol=1e-6)  # tanh(0) = 0: midpoint of [-5, 2]
