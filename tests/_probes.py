@@ -94,6 +94,11 @@ class TwoStateProbe(ProbeTask):
         return state.replace(reward=one, done=state.obs[0], info={**state.info, "success": one})
 
 
+def f64(tree):
+    """A copy of a pytree (or one array) as NumPy float64, for references computed outside JAX."""
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
+
+
 def constant_heads(actor_params, **biases):
     """A copy of an actor's parameters with each named head (`mean`, `log_std`) made constant:
     kernel 0 and the given bias, so the head gives that value at every input."""

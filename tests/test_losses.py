@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import constant_heads, linear_agent, np_actor, np_q, np_sample
+from _probes import constant_heads, f64, linear_agent, np_actor, np_q, np_sample
 
 from relara_jax.losses import discount_mask, make_losses, reward_agent_obs
 from relara_jax.networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussian
@@ -35,10 +35,6 @@ def setup():
     }
     return dict(policy=policy, reward=reward, pa_actor=pa_actor, pa_critic=pa_critic, pa_target=pa_target,
                 ra_actor=ra_actor, ra_critic=ra_critic, ra_target=ra_target, batch=batch)
-
-
-def f64(tree):
-    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
 
 
 def test_tanh_gaussian_sample_and_log_prob_match_the_formula():

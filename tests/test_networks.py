@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _probes import f64
 
 from relara_jax.networks import ResidualBlock, policy_agent_networks, reward_agent_networks
 
@@ -130,10 +131,6 @@ def test_critics_trace_without_making_module_classes_so_threads_can_trace_at_onc
 
 
 # -- whole forward passes against NumPy float64 (spec "Two agents") ----------------------------
-def _np(tree):
-    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
-
-
 def _dense(p, x):
     return x @ p["kernel"] + p["bias"]
 
@@ -177,7 +174,7 @@ TOL = dict(rtol=1e-4, atol=1e-5)
 def assert_forward_matches(nets, actor, critic, obs, second_input, trunk, trunk_name):
     """The actor's mean and squashed log-std and the twin critics on (obs, second_input) equal the
     NumPy float64 forward with `trunk`; returns the expected mean and the critics' output."""
-    a, c = _np(actor)["params"], _np(critic)["params"]
+    a, c = f64(actor)["params"], f64(critic)["params"]
     mean, log_std = nets.actor.apply(actor, jnp.asarray(obs, jnp.float32))
     expected_mean, expected_log_std = np_heads(a, trunk(a["trunk"], obs))
     np.testing.assert_allclose(np.asarray(mean), expected_mean, **TOL)
@@ -191,7 +188,7 @@ def test_reward_agent_forward_matches_numpy_float64(ra):
     nets, actor, critic = ra
     obs = np.asarray(jax.random.normal(jax.random.PRNGKey(12), (16, 37)), np.float64) * 2.0
     suggestion = np.linspace(-1.0, 1.0, 16)[:, None]
-    a, c = _np(actor)["params"], _np(critic)["params"]
+    a, c = f64(actor)["params"], f64(critic)["params"]
     expected_mean, q = assert_forward_matches(nets, actor, critic, obs, suggestion, np_residual_trunk, "ResidualTrunk_0")
 
     # the comparison can tell the architecture from its plausible mistakes (far beyond the tolerance)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import ProbeTask, two_chunks_then_runner
+from _probes import ProbeTask, f64, two_chunks_then_runner
 
 from relara_jax import evaluate, ppo, runner
 from relara_jax.cli import compose
@@ -20,10 +20,6 @@ from relara_jax.relara import run_keys, select_run
 
 TINY = ["algo=ppo", "num_envs=4", "ppo.num_steps=8", "ppo.num_minibatches=2", "ppo.update_epochs=2", "chunk_steps=64",
         "total_steps=128", "tensorboard=false", "progress=false"]
-
-
-def f64(x):
-    return np.asarray(x, np.float64)
 
 
 # -- GAE -------------------------------------------------------------------------------------------

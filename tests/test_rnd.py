@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from _probes import two_chunks_then_runner
+from _probes import f64, two_chunks_then_runner
 
 from relara_jax import ppo, rnd, runner
 from relara_jax.cli import compose
@@ -19,10 +19,6 @@ from relara_jax.relara import select_run
 
 TINY = ["algo=rnd", "num_envs=4", "ppo.num_steps=8", "ppo.num_minibatches=2", "ppo.update_epochs=2", "chunk_steps=64",
         "total_steps=128", "tensorboard=false", "progress=false"]
-
-
-def f64(x):
-    return np.asarray(x, np.float64)
 
 
 # -- the bonus and the predictor ------------------------------------------------------------------

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _probes import LinearTwinQ, ProbeTask, TwoStateProbe, np_q
+from _probes import LinearTwinQ, ProbeTask, TwoStateProbe, f64, np_q
 
 from relara_jax import algos, runner, td3
 from relara_jax.cli import compose
@@ -35,10 +35,6 @@ def linear_networks():
 def np_mode(params, obs):
     p = params["params"]["mu"]
     return np.tanh(obs @ np.asarray(p["kernel"], np.float64) + np.asarray(p["bias"], np.float64)) * SCALE + BIAS
-
-
-def f64(tree):
-    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
 
 
 @pytest.fixture(scope="module")
