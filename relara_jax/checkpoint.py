@@ -27,6 +27,7 @@ import dataclasses
 import datetime as _dt
 import gc
 import hashlib
+import inspect
 import json
 import logging
 import os
@@ -56,22 +57,35 @@ def read_failed() -> bool:
 
 
 def _silence_stray_reads() -> None:
-    """After a failed restore, orbax's other reads finish into a closed event loop and print
-    tracebacks ("Event loop is closed", "Task exception was never retrieved"); the error
-    line says it all, so those are dropped."""
+    """After a failed restore, orbax's other reads are left suspended in a closed event loop.
+    Tensorstore finishing one of them raises "Event loop is closed", and the garbage collector
+    closing one later makes it raise "Encountered error while reading array index" from the
+    GeneratorExit, each printed with pages of traceback whenever it happens, even in a later
+    unrelated call. The error line says it all, so those (and only those) are dropped."""
     global _read_failed
+    if _read_failed:  # the filters are in place already
+        return
     _read_failed = True
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
-
-    def stray(exc) -> bool:
-        return isinstance(exc, RuntimeError) and "Event loop is closed" in str(exc)
-
     excepthook, unraisable = sys.excepthook, sys.unraisablehook
-    sys.excepthook = lambda kind, exc, tb: None if stray(exc) else excepthook(kind, exc, tb)
-    sys.unraisablehook = lambda info: None if stray(info.exc_value) or info.exc_type is RuntimeWarning else unraisable(info)
+    sys.excepthook = lambda kind, exc, tb: None if _stray(exc) else excepthook(kind, exc, tb)
+    sys.unraisablehook = lambda info: None if _stray_unraisable(info) else unraisable(info)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         gc.collect()
+
+
+def _stray(exc) -> bool:
+    return isinstance(exc, RuntimeError) and "Event loop is closed" in str(exc)
+
+
+def _stray_unraisable(info) -> bool:
+    """An orphaned read: a callback into the closed loop, a coroutine never awaited, or a
+    suspended coroutine that raised when it was closed."""
+    if _stray(info.exc_value) or info.exc_type is RuntimeWarning:
+        return True
+    closed = info.exc_value is not None and isinstance(info.exc_value.__cause__ or info.exc_value.__context__, GeneratorExit)
+    return inspect.iscoroutine(info.object) and closed
 
 
 # -- pytree <-> nested dict ------------------------------------------------------------------

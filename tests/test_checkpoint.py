@@ -8,10 +8,14 @@ Every test trains the same micro mountain_car sweep, so one compiled chunk serve
 
 from __future__ import annotations
 
+import gc
 import hashlib
+import inspect
 import json
 import os
 import shutil
+import sys
+import types
 
 import jax
 import numpy as np
@@ -56,6 +60,15 @@ def tree_hash(path):
             with open(full, "rb") as f:
                 digest.update(f.read())
     return digest.hexdigest()
+
+
+def largest_data_file(step_dir):
+    """The largest array data file of a checkpoint's `state` item."""
+    return sorted(
+        (os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
+         if os.sep + "d" + os.sep in os.path.join(root, f)),
+        key=os.path.getsize,
+    )[-1]
 
 
 _SHARED: dict = {}
@@ -234,11 +247,7 @@ def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patc
     run_dir = os.path.join(str(work), f"corrupt_{damage}")
     shutil.copytree(reference.run_dir, run_dir)
     step_dir = os.path.join(run_dir, "checkpoints", "60")
-    data = sorted(
-        (os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
-         if os.sep + "d" + os.sep in os.path.join(root, f)),
-        key=os.path.getsize,
-    )[-1]  # the largest array data file
+    data = largest_data_file(step_dir)
     if damage == "truncate":
         with open(data, "r+b") as f:
             f.truncate(os.path.getsize(data) // 2)
@@ -264,3 +273,43 @@ def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patc
     if damage == "checksum":
         assert "array runs/policy_agent/actor_params/params/mean/kernel does not match its checksum" in err
     assert tree_hash(run_dir) == before  # no metrics cut, no config or log written
+
+
+def unraisable(error, obj):
+    """What Python hands `sys.unraisablehook` when a finalizer raises `error`."""
+    return types.SimpleNamespace(exc_type=type(error), exc_value=error, exc_traceback=error.__traceback__,
+                                 err_msg=None, object=obj)
+
+
+def test_a_failed_restore_leaves_no_tracebacks_for_later(work, reference, trainer, monkeypatch):
+    """Orbax leaves the other reads of a failed restore suspended in a closed event loop. Closing
+    one (as the garbage collector does, at any later moment) makes it raise; that report, and
+    only that kind, is dropped, whichever call comes next."""
+    run_dir = os.path.join(str(work), "orphans")
+    shutil.copytree(reference.run_dir, run_dir)
+    data = largest_data_file(os.path.join(run_dir, "checkpoints", "60"))
+    with open(data, "r+b") as f:
+        f.truncate(os.path.getsize(data) // 2)
+    reported = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    monkeypatch.setattr(checkpoint, "_read_failed", False)  # so the filter goes on top of `reported`
+    manager = checkpoint.Checkpointer(run_dir, read_only=True)
+    try:
+        with pytest.raises(checkpoint.ConfigError, match="corrupt or unreadable"):
+            manager.restore(60, checkpoint.abstract_state(trainer))
+    finally:
+        manager.close()
+    assert checkpoint.read_failed()
+    orphans = [o for o in gc.get_objects() if inspect.iscoroutine(o) and inspect.getcoroutinestate(o) == "CORO_SUSPENDED"]
+    closed = 0
+    for orphan in orphans:  # what the garbage collector does to each: close it, report what it raises
+        try:
+            orphan.close()
+        except Exception as error:  # noqa: BLE001 (orbax raises a bare Exception)
+            closed += 1
+            sys.unraisablehook(unraisable(error, orphan))
+    assert closed  # what the filter is for: if orbax stops leaving such reads, revisit it
+    other = ValueError("a real problem elsewhere")
+    sys.unraisablehook(unraisable(other, object()))
+    assert [info.exc_value for info in reported] == [other]  # the orphans dropped, the rest kept
