@@ -50,26 +50,34 @@ ITEMS = ("state", "actors", "meta")
 SAFE_ON_RESUME = ("total_steps", "checkpoint_every", "keep_checkpoints", "progress", "tensorboard")
 LOCATION_KEYS = ("out_dir", "run_name")
 _read_failed = False  # a restore failed: orbax may still have reads in flight (see cli.exit_cli)
+_filtering = False  # the filters of `_filter_stray_reads` are in place
 
 
 def read_failed() -> bool:
     return _read_failed
 
 
-def _silence_stray_reads() -> None:
-    """After a failed restore, orbax's other reads are left suspended in a closed event loop.
-    Tensorstore finishing one of them raises "Event loop is closed", and the garbage collector
-    closing one later makes it raise "Encountered error while reading array index" from the
-    GeneratorExit, each printed with pages of traceback whenever it happens, even in a later
-    unrelated call. The error line says it all, so those (and only those) are dropped."""
-    global _read_failed
-    if _read_failed:  # the filters are in place already
+def _filter_stray_reads() -> None:
+    """When a restore fails, orbax leaves its other reads suspended in a closed event loop.
+    Tensorstore finishing one of them raises "Event loop is closed" in its own thread, at once
+    or much later, and the garbage collector closing one makes it raise "Encountered error
+    while reading array index" from the GeneratorExit: each is printed with pages of traceback
+    whenever it happens, even during a later, unrelated call. The restore's error says it all,
+    so those reports, and only those, are dropped. The filters go in before the first restore,
+    since the first report can come before the failure reaches us."""
+    global _filtering
+    if _filtering:
         return
-    _read_failed = True
-    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    _filtering = True
     excepthook, unraisable = sys.excepthook, sys.unraisablehook
     sys.excepthook = lambda kind, exc, tb: None if _stray(exc) else excepthook(kind, exc, tb)
     sys.unraisablehook = lambda info: None if _stray_unraisable(info) else unraisable(info)
+
+
+def _note_failed_read() -> None:
+    global _read_failed
+    _read_failed = True
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # "Task was destroyed but it is pending!"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         gc.collect()
@@ -82,7 +90,9 @@ def _stray(exc) -> bool:
 def _stray_unraisable(info) -> bool:
     """An orphaned read: a callback into the closed loop, a coroutine never awaited, or a
     suspended coroutine that raised when it was closed."""
-    if _stray(info.exc_value) or info.exc_type is RuntimeWarning:
+    if _stray(info.exc_value):
+        return True
+    if info.exc_type is RuntimeWarning and "never awaited" in str(info.exc_value):
         return True
     closed = info.exc_value is not None and isinstance(info.exc_value.__cause__ or info.exc_value.__context__, GeneratorExit)
     return inspect.iscoroutine(info.object) and closed
@@ -265,13 +275,12 @@ class Checkpointer:
     def _restore(self, step: int, **items):
         ocp = self._ocp
         where = os.path.join(self._shown, str(step))
+        _filter_stray_reads()
         try:
             with _quiet_absl():
                 return self._manager.restore(int(step), args=ocp.args.Composite(**items))
         except Exception as error:  # orbax and tensorstore raise many kinds
-            # Orbax leaves failed reads of the other arrays behind as asyncio tasks, which log
-            # pages of tracebacks when collected: the one line below says it all.
-            _silence_stray_reads()
+            _note_failed_read()
             raise ConfigError(f"checkpoint {where} is corrupt or unreadable: {_one_line(error)}") from None
 
     def meta(self, step: int) -> dict[str, Any]:

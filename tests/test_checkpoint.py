@@ -290,26 +290,35 @@ def test_a_failed_restore_leaves_no_tracebacks_for_later(work, reference, traine
     data = largest_data_file(os.path.join(run_dir, "checkpoints", "60"))
     with open(data, "r+b") as f:
         f.truncate(os.path.getsize(data) // 2)
-    reported = []
+    reported, dropped = [], []
     monkeypatch.setattr(sys, "unraisablehook", reported.append)
     monkeypatch.setattr(sys, "excepthook", sys.excepthook)
-    monkeypatch.setattr(checkpoint, "_read_failed", False)  # so the filter goes on top of `reported`
-    manager = checkpoint.Checkpointer(run_dir, read_only=True)
-    try:
-        with pytest.raises(checkpoint.ConfigError, match="corrupt or unreadable"):
-            manager.restore(60, checkpoint.abstract_state(trainer))
-    finally:
-        manager.close()
-    assert checkpoint.read_failed()
-    orphans = [o for o in gc.get_objects() if inspect.iscoroutine(o) and inspect.getcoroutinestate(o) == "CORO_SUSPENDED"]
-    closed = 0
-    for orphan in orphans:  # what the garbage collector does to each: close it, report what it raises
+    monkeypatch.setattr(checkpoint, "_filtering", False)  # so the filters go on top of `reported`...
+    stray = checkpoint._stray_unraisable
+
+    def watched(info):  # the filter as it is, noting the closed coroutines it drops
+        if stray(info) and inspect.iscoroutine(info.object):
+            dropped.append(info.object)
+        return stray(info)
+
+    monkeypatch.setattr(checkpoint, "_stray_unraisable", watched)
+    checkpoint._filter_stray_reads()  # ...now, as a restore does first: earlier tests' orphans are still about
+    for _ in range(20):  # how many reads are still pending when the failure ends the restore varies
+        manager = checkpoint.Checkpointer(run_dir, read_only=True)
         try:
-            orphan.close()
-        except Exception as error:  # noqa: BLE001 (orbax raises a bare Exception)
-            closed += 1
-            sys.unraisablehook(unraisable(error, orphan))
-    assert closed  # what the filter is for: if orbax stops leaving such reads, revisit it
+            with pytest.raises(checkpoint.ConfigError, match="corrupt or unreadable"):
+                manager.restore(60, checkpoint.abstract_state(trainer))
+        finally:
+            manager.close()
+        for orphan in [o for o in gc.get_objects() if inspect.iscoroutine(o) and inspect.getcoroutinestate(o) == "CORO_SUSPENDED"]:
+            try:  # what the garbage collector does to each, now or at any later moment
+                orphan.close()
+            except Exception as error:  # noqa: BLE001 (orbax raises a bare Exception)
+                sys.unraisablehook(unraisable(error, orphan))
+        gc.collect()
+        if dropped:
+            break
+    assert dropped  # what the filter is for: if orbax stops leaving such reads, revisit it
     other = ValueError("a real problem elsewhere")
     sys.unraisablehook(unraisable(other, object()))
     assert [info.exc_value for info in reported] == [other]  # the orphans dropped, the rest kept
