@@ -8,14 +8,13 @@ Every test trains the same micro mountain_car sweep, so one compiled chunk serve
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import hashlib
-import inspect
 import json
 import os
 import shutil
 import sys
-import types
 
 import jax
 import numpy as np
@@ -60,15 +59,6 @@ def tree_hash(path):
             with open(full, "rb") as f:
                 digest.update(f.read())
     return digest.hexdigest()
-
-
-def largest_data_file(step_dir):
-    """The largest array data file of a checkpoint's `state` item."""
-    return sorted(
-        (os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
-         if os.sep + "d" + os.sep in os.path.join(root, f)),
-        key=os.path.getsize,
-    )[-1]
 
 
 _SHARED: dict = {}
@@ -247,7 +237,11 @@ def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patc
     run_dir = os.path.join(str(work), f"corrupt_{damage}")
     shutil.copytree(reference.run_dir, run_dir)
     step_dir = os.path.join(run_dir, "checkpoints", "60")
-    data = largest_data_file(step_dir)
+    data = sorted(
+        (os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
+         if os.sep + "d" + os.sep in os.path.join(root, f)),
+        key=os.path.getsize,
+    )[-1]  # the largest array data file
     if damage == "truncate":
         with open(data, "r+b") as f:
             f.truncate(os.path.getsize(data) // 2)
@@ -275,50 +269,58 @@ def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patc
     assert tree_hash(run_dir) == before  # no metrics cut, no config or log written
 
 
-def unraisable(error, obj):
-    """What Python hands `sys.unraisablehook` when a finalizer raises `error`."""
-    return types.SimpleNamespace(exc_type=type(error), exc_value=error, exc_traceback=error.__traceback__,
-                                 err_msg=None, object=obj)
+class _NeverDone:
+    """An awaitable that never completes: a read whose event loop is gone."""
+
+    def __await__(self):
+        yield self
 
 
-def test_a_failed_restore_leaves_no_tracebacks_for_later(work, reference, trainer, monkeypatch):
-    """Orbax leaves the other reads of a failed restore suspended in a closed event loop. Closing
-    one (as the garbage collector does, at any later moment) makes it raise; that report, and
-    only that kind, is dropped, whichever call comes next."""
-    run_dir = os.path.join(str(work), "orphans")
-    shutil.copytree(reference.run_dir, run_dir)
-    data = largest_data_file(os.path.join(run_dir, "checkpoints", "60"))
-    with open(data, "r+b") as f:
-        f.truncate(os.path.getsize(data) // 2)
-    reported, dropped = [], []
+async def _read_shard():
+    try:
+        await _NeverDone()
+    except BaseException as error:  # as orbax's serialization wraps every failed read
+        raise Exception("Encountered error while reading array index") from error
+
+
+class _Finalizer:
+    def __init__(self, action):
+        self.action = action
+
+    def __del__(self):
+        self.action()
+
+
+def test_reads_orphaned_by_a_failed_restore_leave_no_tracebacks_for_later(monkeypatch):
+    """A failed restore leaves orbax's other reads suspended in a closed event loop, in numbers
+    that vary with timing (from none to hundreds). Tensorstore finishing one calls into the
+    closed loop, and the garbage collector closing one makes it raise from the GeneratorExit,
+    at any later moment. Those reports are dropped, and every other one is kept."""
+    reported = []
     monkeypatch.setattr(sys, "unraisablehook", reported.append)
     monkeypatch.setattr(sys, "excepthook", sys.excepthook)
-    monkeypatch.setattr(checkpoint, "_filtering", False)  # so the filters go on top of `reported`...
-    stray = checkpoint._stray_unraisable
+    monkeypatch.setattr(checkpoint, "_filtering", False)  # so the filters go on top of `reported`
+    checkpoint._filter_stray_reads()  # what every restore does first
+    orphan = _read_shard()
+    orphan.send(None)  # suspended at its read
+    closed_loop = asyncio.new_event_loop()
+    closed_loop.close()
+    callback = _Finalizer(lambda: closed_loop.call_soon_threadsafe(print))
+    del orphan, callback
+    gc.collect()  # the finalizers run: each raises, and Python reports it as unraisable
+    assert reported == []
+    real = _Finalizer(lambda: 1 / 0)
+    del real
+    gc.collect()
+    assert [info.exc_type for info in reported] == [ZeroDivisionError]
 
-    def watched(info):  # the filter as it is, noting the closed coroutines it drops
-        if stray(info) and inspect.iscoroutine(info.object):
-            dropped.append(info.object)
-        return stray(info)
 
-    monkeypatch.setattr(checkpoint, "_stray_unraisable", watched)
-    checkpoint._filter_stray_reads()  # ...now, as a restore does first: earlier tests' orphans are still about
-    for _ in range(20):  # how many reads are still pending when the failure ends the restore varies
-        manager = checkpoint.Checkpointer(run_dir, read_only=True)
-        try:
-            with pytest.raises(checkpoint.ConfigError, match="corrupt or unreadable"):
-                manager.restore(60, checkpoint.abstract_state(trainer))
-        finally:
-            manager.close()
-        for orphan in [o for o in gc.get_objects() if inspect.iscoroutine(o) and inspect.getcoroutinestate(o) == "CORO_SUSPENDED"]:
-            try:  # what the garbage collector does to each, now or at any later moment
-                orphan.close()
-            except Exception as error:  # noqa: BLE001 (orbax raises a bare Exception)
-                sys.unraisablehook(unraisable(error, orphan))
-        gc.collect()
-        if dropped:
-            break
-    assert dropped  # what the filter is for: if orbax stops leaving such reads, revisit it
-    other = ValueError("a real problem elsewhere")
-    sys.unraisablehook(unraisable(other, object()))
-    assert [info.exc_value for info in reported] == [other]  # the orphans dropped, the rest kept
+def test_every_restore_puts_the_filters_in_first(reference, trainer, monkeypatch):
+    calls = []
+    monkeypatch.setattr(checkpoint, "_filter_stray_reads", lambda: calls.append(len(calls)))
+    manager = checkpoint.Checkpointer(reference.run_dir, read_only=True)
+    try:
+        manager.restore(60, checkpoint.abstract_state(trainer))
+    finally:
+        manager.close()
+    assert calls == [0, 1]  # the metadata, then the state
