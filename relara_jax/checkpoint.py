@@ -63,21 +63,26 @@ def _filter_stray_reads() -> None:
     or much later, and the garbage collector closing one makes it raise "Encountered error
     while reading array index" from the GeneratorExit: each is printed with pages of traceback
     whenever it happens, even during a later, unrelated call. The restore's error says it all,
-    so those reports, and only those, are dropped. The filters go in before the first restore,
+    so those reports, and only those, are dropped. This filter goes in before the first restore,
     since the first report can come before the failure reaches us."""
     global _filtering
     if _filtering:
         return
     _filtering = True
-    excepthook, unraisable = sys.excepthook, sys.unraisablehook
-    sys.excepthook = lambda kind, exc, tb: None if _stray(exc) else excepthook(kind, exc, tb)
+    unraisable = sys.unraisablehook
     sys.unraisablehook = lambda info: None if _stray_unraisable(info) else unraisable(info)
 
 
 def _note_failed_read() -> None:
+    """Marks that a restore failed. From then on, an uncaught "Event loop is closed" is dropped
+    too, and asyncio's "Task was destroyed but it is pending!" log: both are orphaned reads',
+    and a caller's own crash with that message is never hidden before a restore has failed."""
     global _read_failed
+    if not _read_failed:
+        excepthook = sys.excepthook
+        sys.excepthook = lambda kind, exc, tb: None if _stray(exc) else excepthook(kind, exc, tb)
+        logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     _read_failed = True
-    logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # "Task was destroyed but it is pending!"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         gc.collect()

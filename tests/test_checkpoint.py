@@ -298,8 +298,10 @@ def test_reads_orphaned_by_a_failed_restore_leave_no_tracebacks_for_later(monkey
     at any later moment. Those reports are dropped, and every other one is kept."""
     reported = []
     monkeypatch.setattr(sys, "unraisablehook", reported.append)
-    monkeypatch.setattr(sys, "excepthook", sys.excepthook)
+    crashes = []
+    monkeypatch.setattr(sys, "excepthook", lambda kind, exc, tb: crashes.append(exc))
     monkeypatch.setattr(checkpoint, "_filtering", False)  # so the filters go on top of `reported`
+    monkeypatch.setattr(checkpoint, "_read_failed", False)
     checkpoint._filter_stray_reads()  # what every restore does first
     orphan = _read_shard()
     orphan.send(None)  # suspended at its read
@@ -313,6 +315,12 @@ def test_reads_orphaned_by_a_failed_restore_leave_no_tracebacks_for_later(monkey
     del real
     gc.collect()
     assert [info.exc_type for info in reported] == [ZeroDivisionError]
+    closed = RuntimeError("Event loop is closed")
+    sys.excepthook(RuntimeError, closed, None)
+    assert crashes == [closed]  # before a restore has failed, a crash with that message shows
+    checkpoint._note_failed_read()
+    sys.excepthook(RuntimeError, RuntimeError("Event loop is closed"), None)
+    assert crashes == [closed]  # after, it is an orphaned read's
 
 
 def test_every_restore_puts_the_filters_in_first(reference, trainer, monkeypatch):
