@@ -184,12 +184,8 @@ def main(argv=None):
             row["aggregate_steps_per_s"] = config.chunk_steps * runs / timing.median_s
             del state
         except Exception as error:  # one failing variant must not end the benchmark
-            row["error"] = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
-        print(json.dumps(row), flush=True)
-        results["rows"].append(row)
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(results, f, indent=2)
+            row["error"] = bu.error_text(error)
+        bu.record_row(results, row, args.json)
     ahead.close(wait=False)
     results["elapsed_s"] = time.perf_counter() - start
 

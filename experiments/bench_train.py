@@ -137,7 +137,7 @@ def main(argv=None):
             entry["samples_per_transition"] = config.grad_steps * config.policy_agent.batch_size / config.num_envs
             del state
         except Exception as error:  # one failing configuration must not end the benchmark
-            entry["error"] = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
+            entry["error"] = bu.error_text(error)
         print(json.dumps(entry), flush=True)
         results["configs"].append(entry)
         if args.json:  # partial results survive a killed run

@@ -1,0 +1,206 @@
+"""Fused kernels for the reward agent's residual blocks (Pallas, Triton backend): a study.
+
+The reward agent is 86% of a gradient step's arithmetic (docs/performance.md, flops section),
+and most of it is the three residual blocks of its trunks, `x <- relu(fc2(relu(fc1(x))) + x)`
+at width 256. XLA runs each of the six layers as its own matmul kernel, with the bias add,
+ReLU and residual add (and, backward, the ReLU masks and the bias gradients) in kernels of
+their own. `residual_chain` runs the whole chain of blocks as one forward kernel and one
+backward kernel, each program owning `block_rows` rows of the batch through all six layers:
+
+- forward: each layer's matmul (TF32, as XLA's default precision runs float32 matmuls on the
+  GPU) with its bias add, ReLU and residual add fused; it stores every layer's output, which
+  the backward pass reads, and reads it back for the next layer while it is still on chip or
+  in L2;
+- backward: walks the blocks in reverse, applying the ReLU masks and the residual path as it
+  goes, and stores each layer's pre-activation gradient;
+- the weight and bias gradients (a reduction over the whole batch, which no one program owns)
+  are one batched XLA matmul over the six layers and one sum.
+
+Arrays carry a leading axis of independent networks (runs, or runs x twin critics): `x0`
+[R, B, D], `w` [R, L, D, D] (`L = 2 x blocks`, layer `2i` is block `i`'s fc1), `b` [R, L, D].
+`chain_reference` is the same function in plain jax, and the tests hold the two equal (values
+and gradients, with `interpret=True` on the CPU). `experiments/bench_trunk.py` times them on a
+GPU. Nothing in the trainer uses this module.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+BLOCK_ROWS = 64  # rows of the batch per program, by default
+BLOCK_K = 32  # the contraction is split into chunks of this size (the operands stream through)
+
+
+def chain_reference(x0, w, b, bare: bool = False):
+    """The residual blocks in plain jax: `x0` [..., B, D], `w` [..., L, D, D], `b` [..., L, D].
+
+    With `bare=True`, every layer is `x @ W` alone (no bias, ReLU or residual add): the matmuls
+    of the same shapes, as `experiments/bench_bounds.py`'s matmul-only trunks."""
+    x = x0
+    for i in range(w.shape[-3] // 2):
+        w1, w2 = w[..., 2 * i, :, :], w[..., 2 * i + 1, :, :]
+        if bare:
+            x = (x @ w1) @ w2
+            continue
+        h = jax.nn.relu(x @ w1 + b[..., 2 * i, None, :])
+        x = jax.nn.relu(h @ w2 + b[..., 2 * i + 1, None, :] + x)
+    return x
+
+
+def _check(x0, w, b, block_rows):
+    if x0.ndim != 3 or w.ndim != 4 or b.ndim != 3:
+        raise ValueError(f"residual_chain wants x0 [R, B, D], w [R, L, D, D], b [R, L, D]; got shapes "
+                         f"{x0.shape}, {w.shape}, {b.shape}")
+    r, rows, d = x0.shape
+    layers = w.shape[1]
+    if w.shape != (r, layers, d, d) or b.shape != (r, layers, d) or layers % 2 or layers == 0:
+        raise ValueError(f"residual_chain: w must be [R, L, D, D] and b [R, L, D] with an even L >= 2, matching "
+                         f"x0 [R, B, D] = {x0.shape}; got {w.shape} and {b.shape}")
+    if block_rows < 16 or block_rows & (block_rows - 1) or rows % block_rows or d % BLOCK_K:
+        raise ValueError(f"residual_chain: block_rows ({block_rows}) must be a power of two >= 16 that divides the "
+                         f"batch ({rows}), and the width ({d}) a multiple of {BLOCK_K}")
+
+
+def _params(num_warps, num_stages):
+    return plt.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+
+
+def _dot(a, b, trans_b=False):
+    return plt.dot(a, b, trans_b=trans_b, allow_tf32=True)
+
+
+def _barrier(interpret):
+    """Every thread of the program has stored before any reads back. The interpreter runs a
+    program's operations one after another, so it needs none (and has no lowering for one)."""
+    if not interpret:
+        plt.debug_barrier()
+
+
+def _forward_kernel(x_ref, w_ref, b_ref, act_ref, *, interpret):
+    """One program: `block_rows` rows through every layer. `act_ref` [L, rows, D] gets each
+    layer's output (after its ReLU); layer `l > 0` reads its input back from `act_ref[l - 1]`."""
+    layers, rows, d = act_ref.shape[1:]
+
+    def matmul(read_input, layer):
+        def chunk(j, acc):  # a loop, not unrolled, so that Triton pipelines its loads
+            k = pl.multiple_of(j * BLOCK_K, BLOCK_K)
+            return acc + _dot(read_input(k), w_ref[0, layer, pl.ds(k, BLOCK_K), :])
+
+        acc = jax.lax.fori_loop(0, d // BLOCK_K, chunk, jnp.zeros((rows, d), jnp.float32))
+        return acc + b_ref[0, layer, :][None, :]
+
+    def from_x(k):
+        return x_ref[0, :, pl.ds(k, BLOCK_K)]
+
+    def from_act(layer):
+        return lambda k: act_ref[0, layer, :, pl.ds(k, BLOCK_K)]
+
+    for i in range(layers // 2):
+        read_x = from_x if i == 0 else from_act(2 * i - 1)
+        act_ref[0, 2 * i] = jnp.maximum(matmul(read_x, 2 * i), 0.0)
+        _barrier(interpret)  # the next layer reads what every thread of the program just stored
+        residual = x_ref[0] if i == 0 else act_ref[0, 2 * i - 1]
+        act_ref[0, 2 * i + 1] = jnp.maximum(matmul(from_act(2 * i), 2 * i + 1) + residual, 0.0)
+        _barrier(interpret)
+
+
+def _backward_kernel(g_ref, act_ref, w_ref, dz_ref, dx_ref, *, interpret):
+    """One program, the blocks in reverse. For block `i` with input `x`, hidden `h` and output
+    `y = relu(z2 + x)`, `z2 = h W2 + b2`, `h = relu(z1)`, `z1 = x W1 + b1`, given `dy`:
+    `dz2 = dy * [y > 0]`, `dz1 = (dz2 W2^T) * [h > 0]`, `dx = dz1 W1^T + dz2`.
+    `dz_ref` [L, rows, D] gets every layer's pre-activation gradient; `dx_ref` gets `dx0`."""
+    layers, rows, d = act_ref.shape[1:]
+
+    def matmul_t(layer):  # dz[layer] @ W[layer]^T, contracting over the layer's outputs
+        def chunk(j, acc):
+            k = pl.multiple_of(j * BLOCK_K, BLOCK_K)
+            return acc + _dot(dz_ref[0, layer, :, pl.ds(k, BLOCK_K)], w_ref[0, layer, :, pl.ds(k, BLOCK_K)], trans_b=True)
+
+        return jax.lax.fori_loop(0, d // BLOCK_K, chunk, jnp.zeros((rows, d), jnp.float32))
+
+    g = g_ref[0]
+    for i in reversed(range(layers // 2)):
+        dz2 = jnp.where(act_ref[0, 2 * i + 1] > 0.0, g, 0.0)
+        dz_ref[0, 2 * i + 1] = dz2
+        _barrier(interpret)
+        dz_ref[0, 2 * i] = jnp.where(act_ref[0, 2 * i] > 0.0, matmul_t(2 * i + 1), 0.0)
+        _barrier(interpret)
+        g = matmul_t(2 * i) + dz_ref[0, 2 * i + 1]
+    dx_ref[0] = g
+
+
+def _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows):
+    r, rows, d = x0.shape
+    layers = w.shape[1]
+    grid = (r, rows // block_rows)
+    return pl.pallas_call(
+        functools.partial(_forward_kernel, interpret=interpret),
+        out_shape=jax.ShapeDtypeStruct((r, layers, rows, d), jnp.float32),
+        grid=grid,
+        in_specs=[
+            pl.BlockSpec((1, block_rows, d), lambda n, i: (n, i, 0)),
+            pl.BlockSpec((1, layers, d, d), lambda n, i: (n, 0, 0, 0)),
+            pl.BlockSpec((1, layers, d), lambda n, i: (n, 0, 0)),
+        ],
+        out_specs=pl.BlockSpec((1, layers, block_rows, d), lambda n, i: (n, 0, i, 0)),
+        compiler_params=_params(num_warps, num_stages),
+        interpret=interpret,
+        name="residual_chain_forward",
+    )(x0, w, b)
+
+
+def _backward_call(g, acts, w, interpret, num_warps, num_stages, block_rows):
+    r, layers, rows, d = acts.shape
+    grid = (r, rows // block_rows)
+    rows_spec = pl.BlockSpec((1, block_rows, d), lambda n, i: (n, i, 0))
+    acts_spec = pl.BlockSpec((1, layers, block_rows, d), lambda n, i: (n, 0, i, 0))
+    return pl.pallas_call(
+        functools.partial(_backward_kernel, interpret=interpret),
+        out_shape=(jax.ShapeDtypeStruct((r, layers, rows, d), jnp.float32),
+                   jax.ShapeDtypeStruct((r, rows, d), jnp.float32)),
+        grid=grid,
+        in_specs=[rows_spec, acts_spec, pl.BlockSpec((1, layers, d, d), lambda n, i: (n, 0, 0, 0))],
+        out_specs=(acts_spec, rows_spec),
+        compiler_params=_params(num_warps, num_stages),
+        interpret=interpret,
+        name="residual_chain_backward",
+    )(g, acts, w)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
+def _chain(x0, w, b, interpret, num_warps, num_stages, block_rows):
+    return _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows)[:, -1]
+
+
+def _chain_fwd(x0, w, b, interpret, num_warps, num_stages, block_rows):
+    acts = _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows)
+    return acts[:, -1], (x0, w, acts)
+
+
+def _chain_bwd(interpret, num_warps, num_stages, block_rows, saved, g):
+    x0, w, acts = saved
+    dz, dx0 = _backward_call(g, acts, w, interpret, num_warps, num_stages, block_rows)
+    # layer l's input: x0 for the first, the previous layer's output for the rest
+    dw_first = jnp.einsum("rbi,rbo->rio", x0, dz[:, 0])
+    dw_rest = jnp.einsum("rlbi,rlbo->rlio", acts[:, :-1], dz[:, 1:])
+    dw = jnp.concatenate([dw_first[:, None], dw_rest], axis=1)
+    return dx0, dw, jnp.sum(dz, axis=2)
+
+
+_chain.defvjp(_chain_fwd, _chain_bwd)
+
+
+def residual_chain(x0, w, b, *, interpret: bool = False, num_warps: int = 8, num_stages: int = 2,
+                   block_rows: int = BLOCK_ROWS):
+    """`chain_reference(x0, w, b)` as one fused forward kernel (and, under `jax.grad`, one fused
+    backward kernel plus XLA's weight-gradient matmul). Float32 in and out; the matmuls use TF32
+    on the GPU. `interpret=True` runs the kernels in Pallas's interpreter (any backend). Each
+    program owns `block_rows` rows of one network's batch, with `num_warps` warps and
+    `num_stages` pipeline stages in its contraction loops."""
+    _check(x0, w, b, block_rows)
+    return _chain(x0, w, b, interpret, num_warps, num_stages, block_rows)
