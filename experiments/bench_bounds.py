@@ -18,9 +18,13 @@ is traced (nothing in the package changes):
   the trunks (forward and backward) is gone. The output layers, losses and targets are unchanged;
 - `no Adam`: both agents' Adam steps are plain `params - lr * grads` (the optimiser's element-wise
   passes over each run's 1.54M trained parameters (on ant_far) per gradient step are gone);
-- `matmul-only trunks and no Adam`: both.
+- `matmul-only trunks and no Adam`: both;
+- `fused residual blocks`: not a bound but a candidate. The reward agent's residual blocks run as
+  the fused Pallas kernels of `experiments/trunk_kernels.py` (one forward and one backward
+  kernel per trunk; `--fused-config` sets their warps, stages and rows per program). It
+  computes what the real trainer computes; only its parameters are stacked differently.
 
-The variants learn nothing useful (a trunk without ReLU is linear); only their speed is read.
+The bound variants learn nothing useful (a trunk without ReLU is linear); only their speed is read.
 Every variant is timed at 1 run and at `--runs` vmapped runs, in this one process, after all of
 them have compiled, beside raw physics at the batch of one run and of all runs. The question it
 answers: can a 32-run iteration get below the `runs/8 × one run` time that the 8× goal asks for,
@@ -47,7 +51,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _bench_util as bu  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-VARIANTS = ("real", "collection only", "matmul-only trunks", "no Adam", "matmul-only trunks and no Adam")
+VARIANTS = ("real", "collection only", "matmul-only trunks", "no Adam", "matmul-only trunks and no Adam",
+            "fused residual blocks")
 
 
 def parse_args(argv=None):
@@ -59,6 +64,8 @@ def parse_args(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke test")
     p.add_argument("--compile-workers", type=int, default=4)
+    p.add_argument("--fused-config", default="8:2:64",
+                   help="num_warps:num_stages:block_rows of the fused residual blocks' kernels")
     p.add_argument("--section", default="bounds")
     p.add_argument("--json", default=None)
     p.add_argument("--doc", default=os.path.join(ROOT, "docs", "performance.md"))
@@ -67,6 +74,11 @@ def parse_args(argv=None):
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown or not args.variants:
         p.error(f"--variants: unknown {unknown or 'empty list'}; valid choices: {', '.join(VARIANTS)}")
+    try:
+        warps, stages, rows = (int(v) for v in args.fused_config.split(":"))
+    except ValueError:
+        p.error(f"--fused-config takes num_warps:num_stages:block_rows, like 8:2:64; got {args.fused_config!r}")
+    args.fused_config = {"num_warps": warps, "num_stages": stages, "block_rows": rows}
     if args.runs < 2:
         p.error(f"--runs must be at least 2 (it is timed beside one run); got {args.runs}")
     return args
@@ -122,6 +134,10 @@ def swapped(variant: str):
 
     saved = networks.MLPTrunk, networks.ResidualTrunk, relara._adam_step
     try:
+        if variant == "fused residual blocks":
+            import trunk_kernels
+
+            networks.ResidualTrunk = trunk_kernels.fused_trunk_class()
         if "matmul-only trunks" in variant:
             networks.MLPTrunk, networks.ResidualTrunk = matmul_only_modules()
         if "no Adam" in variant:
@@ -134,13 +150,17 @@ def swapped(variant: str):
 def main(argv=None):
     args = parse_args(argv)
 
+    import trunk_kernels
+
     from relara_jax import runner
     from relara_jax.algos import make_train
     from relara_jax.cli import compose
     from relara_jax.relara import run_keys
 
+    trunk_kernels.FUSED_CONFIG.update(args.fused_config)
     start = time.perf_counter()
-    results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "runs": args.runs, "rows": []}
+    results: dict = {"env": args.env, "card": bu.card_name(), "date": bu.utc_now(), "runs": args.runs, "rows": [],
+                     "fused_config": args.fused_config}
 
     def config_for(variant, runs):
         items = [f"env={args.env}", "progress=false", "tensorboard=false", f"seed={list(range(runs))}"]

@@ -29,6 +29,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
@@ -204,3 +205,46 @@ def residual_chain(x0, w, b, *, interpret: bool = False, num_warps: int = 8, num
     `num_stages` pipeline stages in its contraction loops."""
     _check(x0, w, b, block_rows)
     return _chain(x0, w, b, interpret, num_warps, num_stages, block_rows)
+
+
+# -- the reward agent's trunk with fused residual blocks ---------------------------------------
+
+# The kernels' settings that `FusedResidualTrunk` uses (a benchmark may set them before tracing).
+FUSED_CONFIG = {"num_warps": 8, "num_stages": 2, "block_rows": BLOCK_ROWS}
+
+
+def apply_chain(x, w, b):
+    """The residual blocks on `x` [..., D] with one network's `w` [L, D, D] and `b` [L, D]: the
+    fused kernels on all leading axes' rows at once, or `chain_reference` (the same function)
+    where the rows are not a multiple of the kernels' block (an init on one row, say). On the
+    CPU the kernels run in Pallas's interpreter."""
+    rows = int(np.prod(x.shape[:-1]))
+    if rows % FUSED_CONFIG["block_rows"]:
+        return chain_reference(x, w, b)
+    flat = x.reshape(1, rows, x.shape[-1]).astype(jnp.float32)
+    out = residual_chain(flat, w[None], b[None], interpret=jax.default_backend() == "cpu", **FUSED_CONFIG)
+    return out.reshape(x.shape)
+
+
+def fused_trunk_class():
+    """A subclass of `networks.ResidualTrunk` (same fields and arithmetic) whose residual blocks
+    run as `apply_chain`. Their weights are two stacked parameters, `blocks_kernel` [2 x blocks,
+    width, width] and `blocks_bias` [2 x blocks, width] (layer `2i` is block `i`'s fc1),
+    initialised as PyTorch initialises each `nn.Linear(width, width)`. Float32 only."""
+    import flax.linen as nn
+
+    from relara_jax import networks
+
+    class FusedResidualTrunk(networks.ResidualTrunk):
+        @nn.compact
+        def __call__(self, x):
+            if jnp.dtype(self.dtype) != jnp.float32:
+                raise ValueError(f"the fused residual blocks compute in float32 only; got dtype {self.dtype}")
+            x = networks.TorchDense(self.width, self.dtype)(x)
+            init = networks._torch_uniform(self.width)
+            w = self.param("blocks_kernel", init, (2 * self.blocks, self.width, self.width))
+            b = self.param("blocks_bias", init, (2 * self.blocks, self.width))
+            x = apply_chain(x, w, b)
+            return nn.relu(networks.TorchDense(self.out, self.dtype)(x))
+
+    return FusedResidualTrunk

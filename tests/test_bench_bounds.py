@@ -99,3 +99,25 @@ def test_quick_bounds_time_each_variant_at_one_and_all_runs(tmp_path):
     assert "| real |" in text and "| matmul-only trunks and no Adam |" in text
     real_one = rows[0]["iteration_ms"]
     assert f"at most {2 / 8 * real_one:.1f} ms" in text
+
+
+def test_fused_residual_blocks_train_the_reward_agent_with_stacked_block_weights(monkeypatch):
+    """The candidate variant: the reward agent's trunks hold their blocks as two stacked
+    parameters, the policy agent's are untouched, and a chunk trains with the kernels (in the
+    interpreter on the CPU) to finite losses; the swap is undone afterwards."""
+    bb = load("bench_bounds")
+    tk = load("trunk_kernels")
+    monkeypatch.setitem(tk.FUSED_CONFIG, "block_rows", 16)
+    config = compose([*TINY, "reward_agent.burn_in=4", "policy_agent.burn_in=8"])
+    with bb.swapped("fused residual blocks"):
+        trainer = make_train(config)
+        state = trainer.init(*run_keys(config))
+        state, summary = trainer.chunk(state)
+    assert networks.ResidualTrunk.__name__ == "ResidualTrunk"
+    reward, policy = state.runs.reward_agent, state.runs.policy_agent
+    assert [k.shape[-3:] for k in _leaves(reward.actor_params, "blocks_kernel")] == [(6, 256, 256)]
+    assert [k.shape[-3:] for k in _leaves(reward.critic_params, "blocks_kernel")] == [(6, 256, 256)]
+    assert not _leaves(policy.critic_params, "blocks_kernel")
+    losses = {k: v for k, v in summary.items() if "loss" in k}
+    assert losses and all(np.all(np.isfinite(np.asarray(v))) for v in losses.values())
+    assert float(np.abs(np.asarray(summary["reward_agent/critic_loss"])).sum()) > 0

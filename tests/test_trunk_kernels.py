@@ -122,3 +122,29 @@ def test_bench_trunk_refuses_bad_arguments(capsys):
         with pytest.raises(SystemExit):
             bench.parse_args(argv)
         assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("rows", [64, 3])  # the kernels; the reference where rows miss the block
+def test_fused_trunk_equals_the_residual_trunk_with_the_same_weights(rows, monkeypatch):
+    monkeypatch.setitem(tk.FUSED_CONFIG, "block_rows", 32)
+    real, fused = networks.ResidualTrunk(width=32, blocks=3, out=8), tk.fused_trunk_class()(width=32, blocks=3, out=8)
+    x = jax.random.normal(jax.random.key(2), (rows, 5))
+    real_params = real.init(jax.random.key(3), x)["params"]
+    blocks = [real_params[f"ResidualBlock_{i}"][fc] for i in range(3) for fc in ("fc1", "fc2")]
+    fused_params = {"TorchDense_0": real_params["TorchDense_0"], "TorchDense_1": real_params["TorchDense_1"],
+                    "blocks_kernel": jnp.stack([p["kernel"] for p in blocks]),
+                    "blocks_bias": jnp.stack([p["bias"] for p in blocks])}
+    init = fused.init(jax.random.key(3), x)["params"]
+    assert jax.tree.map(jnp.shape, init) == jax.tree.map(jnp.shape, fused_params)
+    np.testing.assert_allclose(fused.apply({"params": fused_params}, x), real.apply({"params": real_params}, x),
+                               rtol=1e-5, atol=1e-5)
+    # the input's gradient through both (the weights' gradients are held equal above, per layer)
+    dx_fused = jax.grad(lambda x: jnp.sum(fused.apply({"params": fused_params}, x) ** 2))(x)
+    dx_real = jax.grad(lambda x: jnp.sum(real.apply({"params": real_params}, x) ** 2))(x)
+    np.testing.assert_allclose(dx_fused, dx_real, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_trunk_refuses_bfloat16():
+    trunk = tk.fused_trunk_class()(width=32, blocks=1, out=8, dtype=jnp.bfloat16)
+    with pytest.raises(ValueError, match="float32 only"):
+        trunk.init(jax.random.key(0), jnp.zeros((2, 5)))
