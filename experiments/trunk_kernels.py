@@ -8,13 +8,14 @@ their own. `residual_chain` runs the whole chain of blocks as one forward kernel
 backward kernel, each program owning `block_rows` rows of the batch through all six layers:
 
 - forward: each layer's matmul (TF32, as XLA's default precision runs float32 matmuls on the
-  GPU) with its bias add, ReLU and residual add fused; it stores every layer's output, which
+  GPU) with its bias add, ReLU and residual add fused; it stores every layer's input, which
   the backward pass reads, and reads it back for the next layer while it is still on chip or
-  in L2;
+  in L2. A forward that no gradient follows (a target critic, an actor sampling) stores only
+  three scratch layers and the output;
 - backward: walks the blocks in reverse, applying the ReLU masks and the residual path as it
-  goes, and stores each layer's pre-activation gradient;
-- the weight and bias gradients (a reduction over the whole batch, which no one program owns)
-  are one batched XLA matmul over the six layers and one sum.
+  goes, stores each layer's pre-activation gradient and adds its rows' bias gradients in;
+- the weight gradients (a reduction over the whole batch, which no one program owns) are one
+  batched XLA matmul over the six layers.
 
 Arrays carry a leading axis of independent networks (runs, or runs x twin critics): `x0`
 [R, B, D], `w` [R, L, D, D] (`L = 2 x blocks`, layer `2i` is block `i`'s fc1), `b` [R, L, D].
@@ -82,10 +83,23 @@ def _barrier(interpret):
         plt.debug_barrier()
 
 
-def _forward_kernel(x_ref, w_ref, b_ref, act_ref, *, interpret):
-    """One program: `block_rows` rows through every layer. `act_ref` [L, rows, D] gets each
-    layer's output (after its ReLU); layer `l > 0` reads its input back from `act_ref[l - 1]`."""
-    layers, rows, d = act_ref.shape[1:]
+def _forward_kernel(x_ref, w_ref, b_ref, xs_ref, y_ref, *, interpret, save):
+    """One program: `block_rows` rows through every layer; `y_ref` gets the last block's output.
+
+    With `save`, `xs_ref` [L, rows, D] gets every layer's input (`xs[0]` is `x0`), which the
+    backward pass reads. Without, `xs_ref` [3, rows, D] is scratch: the blocks' inputs alternate
+    between slots 0 and 1 and the hidden layer takes slot 2, so no layer overwrites what it
+    reads. Either way, a layer reads its input back from `xs_ref` by chunks while it is still
+    in L2 (or on chip)."""
+    layers, d = w_ref.shape[1], w_ref.shape[-1]
+    rows = y_ref.shape[1]
+    blocks = layers // 2
+
+    def block_slot(i):  # where block i's input lies (block 0 reads x_ref)
+        return 2 * i if save else i % 2
+
+    def hidden_slot(i):
+        return 2 * i + 1 if save else 2
 
     def matmul(read_input, layer):
         def chunk(j, acc):  # a loop, not unrolled, so that Triton pipelines its loads
@@ -95,27 +109,36 @@ def _forward_kernel(x_ref, w_ref, b_ref, act_ref, *, interpret):
         acc = jax.lax.fori_loop(0, d // BLOCK_K, chunk, jnp.zeros((rows, d), jnp.float32))
         return acc + b_ref[0, layer, :][None, :]
 
-    def from_x(k):
-        return x_ref[0, :, pl.ds(k, BLOCK_K)]
+    def reader(slot):
+        if slot is None:
+            return lambda k: x_ref[0, :, pl.ds(k, BLOCK_K)]
+        return lambda k: xs_ref[0, slot, :, pl.ds(k, BLOCK_K)]
 
-    def from_act(layer):
-        return lambda k: act_ref[0, layer, :, pl.ds(k, BLOCK_K)]
-
-    for i in range(layers // 2):
-        read_x = from_x if i == 0 else from_act(2 * i - 1)
-        act_ref[0, 2 * i] = jnp.maximum(matmul(read_x, 2 * i), 0.0)
+    if save:
+        xs_ref[0, 0] = x_ref[0]
+    for i in range(blocks):
+        source = None if i == 0 else block_slot(i)
+        xs_ref[0, hidden_slot(i)] = jnp.maximum(matmul(reader(source), 2 * i), 0.0)
         _barrier(interpret)  # the next layer reads what every thread of the program just stored
-        residual = x_ref[0] if i == 0 else act_ref[0, 2 * i - 1]
-        act_ref[0, 2 * i + 1] = jnp.maximum(matmul(from_act(2 * i), 2 * i + 1) + residual, 0.0)
-        _barrier(interpret)
+        residual = x_ref[0] if i == 0 else xs_ref[0, block_slot(i)]
+        out = jnp.maximum(matmul(reader(hidden_slot(i)), 2 * i + 1) + residual, 0.0)
+        if i == blocks - 1:
+            y_ref[0] = out
+        else:
+            xs_ref[0, block_slot(i + 1)] = out
+            _barrier(interpret)
 
 
-def _backward_kernel(g_ref, act_ref, w_ref, dz_ref, dx_ref, *, interpret):
+def _backward_kernel(g_ref, xs_ref, y_ref, w_ref, db_in_ref, dz_ref, dx_ref, db_ref, *, interpret):
     """One program, the blocks in reverse. For block `i` with input `x`, hidden `h` and output
     `y = relu(z2 + x)`, `z2 = h W2 + b2`, `h = relu(z1)`, `z1 = x W1 + b1`, given `dy`:
     `dz2 = dy * [y > 0]`, `dz1 = (dz2 W2^T) * [h > 0]`, `dx = dz1 W1^T + dz2`.
-    `dz_ref` [L, rows, D] gets every layer's pre-activation gradient; `dx_ref` gets `dx0`."""
-    layers, rows, d = act_ref.shape[1:]
+    `dz_ref` [L, rows, D] gets every layer's pre-activation gradient, `dx_ref` gets `dx0`, and
+    each program adds its rows' sums of `dz` into `db_ref` [L, D] (zeros on entry, aliased to
+    `db_in_ref`): the bias gradients, without another pass over `dz`."""
+    del db_in_ref  # the same buffer as db_ref
+    layers, rows, d = xs_ref.shape[1:]
+    blocks = layers // 2
 
     def matmul_t(layer):  # dz[layer] @ W[layer]^T, contracting over the layer's outputs
         def chunk(j, acc):
@@ -124,73 +147,77 @@ def _backward_kernel(g_ref, act_ref, w_ref, dz_ref, dx_ref, *, interpret):
 
         return jax.lax.fori_loop(0, d // BLOCK_K, chunk, jnp.zeros((rows, d), jnp.float32))
 
+    def keep(layer, dz):
+        dz_ref[0, layer] = dz
+        plt.atomic_add(db_ref, (jnp.int32(0), jnp.int32(layer), pl.ds(0, d)), jnp.sum(dz, axis=0))
+
     g = g_ref[0]
-    for i in reversed(range(layers // 2)):
-        dz2 = jnp.where(act_ref[0, 2 * i + 1] > 0.0, g, 0.0)
-        dz_ref[0, 2 * i + 1] = dz2
+    for i in reversed(range(blocks)):
+        out = y_ref[0] if i == blocks - 1 else xs_ref[0, 2 * i + 2]
+        dz2 = jnp.where(out > 0.0, g, 0.0)
+        keep(2 * i + 1, dz2)
         _barrier(interpret)
-        dz_ref[0, 2 * i] = jnp.where(act_ref[0, 2 * i] > 0.0, matmul_t(2 * i + 1), 0.0)
+        keep(2 * i, jnp.where(xs_ref[0, 2 * i + 1] > 0.0, matmul_t(2 * i + 1), 0.0))
         _barrier(interpret)
         g = matmul_t(2 * i) + dz_ref[0, 2 * i + 1]
     dx_ref[0] = g
 
 
-def _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows):
+def _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows, save):
     r, rows, d = x0.shape
     layers = w.shape[1]
-    grid = (r, rows // block_rows)
+    slots = layers if save else 3
+    rows_spec = pl.BlockSpec((1, block_rows, d), lambda n, i: (n, i, 0))
     return pl.pallas_call(
-        functools.partial(_forward_kernel, interpret=interpret),
-        out_shape=jax.ShapeDtypeStruct((r, layers, rows, d), jnp.float32),
-        grid=grid,
+        functools.partial(_forward_kernel, interpret=interpret, save=save),
+        out_shape=(jax.ShapeDtypeStruct((r, slots, rows, d), jnp.float32), jax.ShapeDtypeStruct((r, rows, d), jnp.float32)),
+        grid=(r, rows // block_rows),
         in_specs=[
-            pl.BlockSpec((1, block_rows, d), lambda n, i: (n, i, 0)),
+            rows_spec,
             pl.BlockSpec((1, layers, d, d), lambda n, i: (n, 0, 0, 0)),
             pl.BlockSpec((1, layers, d), lambda n, i: (n, 0, 0)),
         ],
-        out_specs=pl.BlockSpec((1, layers, block_rows, d), lambda n, i: (n, 0, i, 0)),
+        out_specs=(pl.BlockSpec((1, slots, block_rows, d), lambda n, i: (n, 0, i, 0)), rows_spec),
         compiler_params=_params(num_warps, num_stages),
         interpret=interpret,
-        name="residual_chain_forward",
+        name="residual_chain_forward" if save else "residual_chain_forward_nosave",
     )(x0, w, b)
 
 
-def _backward_call(g, acts, w, interpret, num_warps, num_stages, block_rows):
-    r, layers, rows, d = acts.shape
-    grid = (r, rows // block_rows)
+def _backward_call(g, xs, y, w, interpret, num_warps, num_stages, block_rows):
+    r, layers, rows, d = xs.shape
     rows_spec = pl.BlockSpec((1, block_rows, d), lambda n, i: (n, i, 0))
-    acts_spec = pl.BlockSpec((1, layers, block_rows, d), lambda n, i: (n, 0, i, 0))
+    layers_spec = pl.BlockSpec((1, layers, block_rows, d), lambda n, i: (n, 0, i, 0))
+    bias_spec = pl.BlockSpec((1, layers, d), lambda n, i: (n, 0, 0))
     return pl.pallas_call(
         functools.partial(_backward_kernel, interpret=interpret),
         out_shape=(jax.ShapeDtypeStruct((r, layers, rows, d), jnp.float32),
-                   jax.ShapeDtypeStruct((r, rows, d), jnp.float32)),
-        grid=grid,
-        in_specs=[rows_spec, acts_spec, pl.BlockSpec((1, layers, d, d), lambda n, i: (n, 0, 0, 0))],
-        out_specs=(acts_spec, rows_spec),
+                   jax.ShapeDtypeStruct((r, rows, d), jnp.float32),
+                   jax.ShapeDtypeStruct((r, layers, d), jnp.float32)),
+        grid=(r, rows // block_rows),
+        in_specs=[rows_spec, layers_spec, rows_spec, pl.BlockSpec((1, layers, d, d), lambda n, i: (n, 0, 0, 0)), bias_spec],
+        out_specs=(layers_spec, rows_spec, bias_spec),
+        input_output_aliases={4: 2},
         compiler_params=_params(num_warps, num_stages),
         interpret=interpret,
         name="residual_chain_backward",
-    )(g, acts, w)
+    )(g, xs, y, w, jnp.zeros((r, layers, d), jnp.float32))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
 def _chain(x0, w, b, interpret, num_warps, num_stages, block_rows):
-    return _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows)[:, -1]
+    return _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows, save=False)[1]
 
 
 def _chain_fwd(x0, w, b, interpret, num_warps, num_stages, block_rows):
-    acts = _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows)
-    return acts[:, -1], (x0, w, acts)
+    xs, y = _forward_call(x0, w, b, interpret, num_warps, num_stages, block_rows, save=True)
+    return y, (xs, y, w)
 
 
 def _chain_bwd(interpret, num_warps, num_stages, block_rows, saved, g):
-    x0, w, acts = saved
-    dz, dx0 = _backward_call(g, acts, w, interpret, num_warps, num_stages, block_rows)
-    # layer l's input: x0 for the first, the previous layer's output for the rest
-    dw_first = jnp.einsum("rbi,rbo->rio", x0, dz[:, 0])
-    dw_rest = jnp.einsum("rlbi,rlbo->rlio", acts[:, :-1], dz[:, 1:])
-    dw = jnp.concatenate([dw_first[:, None], dw_rest], axis=1)
-    return dx0, dw, jnp.sum(dz, axis=2)
+    xs, y, w = saved
+    dz, dx0, db = _backward_call(g, xs, y, w, interpret, num_warps, num_stages, block_rows)
+    return dx0, jnp.einsum("rlbi,rlbo->rlio", xs, dz), db
 
 
 _chain.defvjp(_chain_fwd, _chain_bwd)

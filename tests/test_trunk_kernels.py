@@ -97,7 +97,7 @@ def test_kernels_lower_to_triton_at_the_trainers_shapes():
         return jnp.sum(tk.residual_chain(x0, w, b))
 
     text = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).trace(x0, w, b).lower(lowering_platforms=("cuda",)).as_text()
-    assert text.count("__gpu$xla.gpu.triton") == 2  # one forward, one backward kernel
+    assert text.count("__gpu$xla.gpu.triton") == 2  # one forward (saving), one backward kernel
     assert "residual_chain_forward" in text and "residual_chain_backward" in text
 
 
@@ -148,3 +148,11 @@ def test_fused_trunk_refuses_bfloat16():
     trunk = tk.fused_trunk_class()(width=32, blocks=1, out=8, dtype=jnp.bfloat16)
     with pytest.raises(ValueError, match="float32 only"):
         trunk.init(jax.random.key(0), jnp.zeros((2, 5)))
+
+
+def test_a_forward_without_gradient_saves_nothing_and_lowers_to_its_own_kernel():
+    x0, w, b, _ = _inputs(layers=6)
+    np.testing.assert_allclose(_fused(x0, w, b), tk.chain_reference(x0, w, b), rtol=1e-5, atol=1e-5)
+    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (x0, w, b)]
+    text = jax.jit(tk.residual_chain).trace(*shapes).lower(lowering_platforms=("cuda",)).as_text()
+    assert "residual_chain_forward_nosave" in text and "residual_chain_backward" not in text
