@@ -21,7 +21,8 @@ Arrays carry a leading axis of independent networks (runs, or runs x twin critic
 [R, B, D], `w` [R, L, D, D] (`L = 2 x blocks`, layer `2i` is block `i`'s fc1), `b` [R, L, D].
 `chain_reference` is the same function in plain jax, and the tests hold the two equal (values
 and gradients, with `interpret=True` on the CPU). `experiments/bench_trunk.py` times them on a
-GPU. Nothing in the trainer uses this module.
+GPU. The package does not use this module: `experiments/bench_bounds.py`'s `fused residual
+blocks` variant puts `fused_trunk_class()` into the trainer only while it traces.
 """
 
 from __future__ import annotations
