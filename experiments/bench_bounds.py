@@ -78,6 +78,9 @@ def parse_args(argv=None):
         warps, stages, rows = (int(v) for v in args.fused_config.split(":"))
     except ValueError:
         p.error(f"--fused-config takes num_warps:num_stages:block_rows, like 8:2:64; got {args.fused_config!r}")
+    if min(warps, stages) < 1 or rows not in (16, 32, 64, 128, 256):
+        p.error(f"--fused-config: num_warps and num_stages must be positive and block_rows one of 16, 32, 64, 128, 256 "
+                f"(a row count that the batch divides, or every call would fall back to XLA); got {args.fused_config!r}")
     args.fused_config = {"num_warps": warps, "num_stages": stages, "block_rows": rows}
     if args.runs < 2:
         p.error(f"--runs must be at least 2 (it is timed beside one run); got {args.runs}")

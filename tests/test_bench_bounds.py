@@ -80,6 +80,10 @@ def test_bad_arguments_name_the_valid_choices(capsys):
     with pytest.raises(SystemExit):
         bb.parse_args(["--runs", "1"])
     assert "--runs must be at least 2" in capsys.readouterr().err
+    for bad in ("8:2", "8:2:24", "0:2:64"):
+        with pytest.raises(SystemExit):
+            bb.parse_args(["--fused-config", bad])
+        assert "--fused-config" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -118,7 +118,9 @@ def test_bench_trunk_quick_writes_its_section(tmp_path):
 
 def test_bench_trunk_refuses_bad_arguments(capsys):
     bench = load("bench_trunk")
-    for argv, message in ((["--configs", "8:2"], "triples"), (["--runs", "0"], ">= 1"), (["--iters", "0"], "positive")):
+    for argv, message in ((["--configs", "8:2"], "triples"), (["--runs", "0"], ">= 1"), (["--iters", "0"], "positive"),
+                          (["--configs", "8:2:24"], "power of two"), (["--batch", "1000", "--configs", "8:2:64"], "divides"),
+                          (["--width", "100"], "multiple of 32")):
         with pytest.raises(SystemExit):
             bench.parse_args(argv)
         assert message in capsys.readouterr().err
