@@ -385,13 +385,13 @@ def run_header(
     return "\n".join(lines)
 
 
-def record_row(results: dict, row: dict, json_path: str | None) -> None:
-    """Prints `row` as one JSON line, appends it to `results["rows"]` and rewrites `json_path`
+def record_row(results: dict, row: dict, json_path: str | None, key: str = "rows") -> None:
+    """Prints `row` as one JSON line, appends it to `results[key]` and rewrites `json_path`
     (when given), so the rows measured so far survive a run cut off by its time limit."""
     import json
 
     print(json.dumps(row), flush=True)
-    results["rows"].append(row)
+    results[key].append(row)
     if json_path:
         with open(json_path, "w") as f:
             json.dump(results, f, indent=2)
@@ -399,7 +399,8 @@ def record_row(results: dict, row: dict, json_path: str | None) -> None:
 
 def error_text(error: BaseException, limit: int = 200) -> str:
     """One line for a row that failed: the exception's type and its message's first line."""
-    return f"{type(error).__name__}: {str(error).splitlines()[0][:limit] if str(error) else ''}"
+    lines = str(error).splitlines()
+    return f"{type(error).__name__}: {lines[0][:limit] if lines else ''}"
 
 
 # -- a named section of a Markdown file ---------------------------------------------------------

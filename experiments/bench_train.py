@@ -138,11 +138,7 @@ def main(argv=None):
             del state
         except Exception as error:  # one failing configuration must not end the benchmark
             entry["error"] = bu.error_text(error)
-        print(json.dumps(entry), flush=True)
-        results["configs"].append(entry)
-        if args.json:  # partial results survive a killed run
-            with open(args.json, "w") as f:
-                json.dump(results, f, indent=2)
+        bu.record_row(results, entry, args.json, key="configs")  # partial results survive a killed run
         return entry
 
     # The plan, in timing order. Every program is compiled ahead in `--compile-workers` threads.

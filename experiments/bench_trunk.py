@@ -69,11 +69,12 @@ def parse_args(argv=None):
     if args.quick:
         args.batch, args.width, args.blocks, args.iters, args.repeats = 64, 64, 2, 2, 1
         args.runs, args.configs = [1, 2], [(4, 2, 32)]
-    bad = [c for c in args.configs if c[2] < 16 or c[2] & (c[2] - 1) or args.batch % c[2]]
-    if bad:
-        p.error(f"--configs: block_rows must be a power of two >= 16 that divides --batch ({args.batch}); got {bad}")
-    if args.width % 32:
-        p.error(f"--width must be a multiple of 32 (the kernels' contraction chunk); got {args.width}")
+    import trunk_kernels as tk
+
+    for config in args.configs:
+        problem = tk.layout_error(config[2], args.batch, args.width)
+        if problem:
+            p.error(f"--configs {':'.join(map(str, config))} with --batch {args.batch} --width {args.width}: {problem}")
     return args
 
 

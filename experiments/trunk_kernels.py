@@ -55,6 +55,15 @@ def chain_reference(x0, w, b, bare: bool = False):
     return x
 
 
+def layout_error(block_rows: int, rows: int, width: int) -> str | None:
+    """Why the kernels cannot take `rows` x `width` in blocks of `block_rows` rows, or None."""
+    if block_rows < 16 or block_rows & (block_rows - 1) or rows % block_rows:
+        return f"block_rows ({block_rows}) must be a power of two >= 16 that divides the batch ({rows})"
+    if width % BLOCK_K:
+        return f"the width ({width}) must be a multiple of {BLOCK_K} (the contraction's chunk)"
+    return None
+
+
 def _check(x0, w, b, block_rows):
     if x0.ndim != 3 or w.ndim != 4 or b.ndim != 3:
         raise ValueError(f"residual_chain wants x0 [R, B, D], w [R, L, D, D], b [R, L, D]; got shapes "
@@ -64,9 +73,9 @@ def _check(x0, w, b, block_rows):
     if w.shape != (r, layers, d, d) or b.shape != (r, layers, d) or layers % 2 or layers == 0:
         raise ValueError(f"residual_chain: w must be [R, L, D, D] and b [R, L, D] with an even L >= 2, matching "
                          f"x0 [R, B, D] = {x0.shape}; got {w.shape} and {b.shape}")
-    if block_rows < 16 or block_rows & (block_rows - 1) or rows % block_rows or d % BLOCK_K:
-        raise ValueError(f"residual_chain: block_rows ({block_rows}) must be a power of two >= 16 that divides the "
-                         f"batch ({rows}), and the width ({d}) a multiple of {BLOCK_K}")
+    problem = layout_error(block_rows, rows, d)
+    if problem:
+        raise ValueError(f"residual_chain: {problem}")
 
 
 def _params(num_warps, num_stages):
