@@ -83,7 +83,16 @@ def _params(num_warps, num_stages):
 
 
 def _dot(a, b, trans_b=False):
-    return plt.dot(a, b, trans_b=trans_b, allow_tf32=True)
+    """`a @ b` (or `a @ b.T`) with float32 accumulation, at TF32 (`Precision.HIGH`, which the
+    Triton lowering maps to TF32 inputs). Written as `lax.dot_general`, not Pallas's own `dot`
+    helper, which has moved between Pallas modules from one jax release to the next."""
+    dims = (((1,), (1 if trans_b else 0,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, precision=jax.lax.Precision.HIGH, preferred_element_type=jnp.float32)
+
+
+# Pallas's atomics live in `pallas.triton` on the jax releases the project supports, and lived in
+# `pallas` itself before that.
+_atomic_add = getattr(plt, "atomic_add", None) or pl.atomic_add
 
 
 def _barrier(interpret):
@@ -159,7 +168,7 @@ def _backward_kernel(g_ref, xs_ref, y_ref, w_ref, db_in_ref, dz_ref, dx_ref, db_
 
     def keep(layer, dz):
         dz_ref[0, layer] = dz
-        plt.atomic_add(db_ref, (jnp.int32(0), jnp.int32(layer), pl.ds(0, d)), jnp.sum(dz, axis=0))
+        _atomic_add(db_ref, (jnp.int32(0), jnp.int32(layer), pl.ds(0, d)), jnp.sum(dz, axis=0))
 
     g = g_ref[0]
     for i in reversed(range(blocks)):
