@@ -90,9 +90,11 @@ def _dot(a, b, trans_b=False):
     return jax.lax.dot_general(a, b, dims, precision=jax.lax.Precision.HIGH, preferred_element_type=jnp.float32)
 
 
-# Pallas's atomics live in `pallas.triton` on the jax releases the project supports, and lived in
-# `pallas` itself before that.
-_atomic_add = getattr(plt, "atomic_add", None) or pl.atomic_add
+def _atomic_add(*args):
+    """Pallas's atomic add: in `pallas.triton` on the jax releases the project supports, and in
+    `pallas` itself before that. Looked up when a kernel traces, so a jax without it fails that
+    kernel (an error row in the benchmarks), not the import of this module."""
+    return (getattr(plt, "atomic_add", None) or pl.atomic_add)(*args)
 
 
 def _barrier(interpret):
