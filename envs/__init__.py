@@ -3,6 +3,8 @@
     from relara_jax import envs
     env = envs.make("ant_far")              # the task, Brax Env API
     env = envs.make("ant_far", threshold=2.5)
+    env = envs.make("ant_far", model="brax")    # Brax's ant instead of gymnasium's
+    env = envs.make("ant_far", solver="exact")  # the model file's own integrator and solver
     envs.names()                            # every registered task
 """
 
@@ -12,7 +14,8 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
-from ._base import MjxTask, f32
+from ._base import MjxTask, PhysicsConfig, f32
+from ._physics import MODELS, SOLVERS
 from .ant import AntConfig, AntGoal
 from .humanoid import HumanoidConfig, HumanoidHeight
 from .mountain_car import MountainCar, MountainCarConfig
@@ -39,19 +42,9 @@ _REGISTRY: dict[str, TaskSpec] = {
     "ant_very_far": TaskSpec(AntGoal, AntConfig, {"goal": "distance", "threshold": 4.0}),
     "walker_keep": TaskSpec(WalkerKeep, WalkerConfig, {}),
     "humanoid_keep": TaskSpec(
-        HumanoidHeight,
-        HumanoidConfig,
-        {
-            "model": "humanoidstandup.xml",
-            "threshold": 0.2,
-            "healthy_z_range": None,
-            # Brax's humanoidstandup keeps the XML's solver settings and Euler damping.
-            "solver_iterations": None,
-            "solver_ls_iterations": None,
-            "disable_euler_damp": False,
-        },
+        HumanoidHeight, HumanoidConfig, {"robot": "humanoidstandup", "threshold": 0.2, "healthy_z_range": None}
     ),
-    "humanoid_stand": TaskSpec(HumanoidHeight, HumanoidConfig, {"model": "humanoid.xml", "threshold": 1.3}),
+    "humanoid_stand": TaskSpec(HumanoidHeight, HumanoidConfig, {"robot": "humanoid", "threshold": 1.3}),
     "mountain_car": TaskSpec(MountainCar, MountainCarConfig, {}),
 }
 
@@ -84,6 +77,6 @@ def make(name: str, **overrides):
 
 __all__ = [
     "AntConfig", "AntGoal", "AutoReset", "EpisodeMetrics", "HumanoidConfig", "HumanoidHeight",
-    "MjxTask", "MountainCar", "MountainCarConfig", "TaskSpec", "TimeLimit", "VmapWrapper",
+    "MODELS", "MjxTask", "MountainCar", "MountainCarConfig", "PhysicsConfig", "SOLVERS", "TaskSpec", "TimeLimit", "VmapWrapper",
     "WalkerConfig", "WalkerKeep", "f32", "make", "names", "spec", "task_config", "wrap_for_training",
 ]

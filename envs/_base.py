@@ -12,12 +12,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from brax.envs.base import Env, State
-from brax.io import mjcf
-from etils import epath
 from mujoco import mjx
+
+from ._physics import load_mj_model, physics_for
 
 
 def f32(x) -> jax.Array:
@@ -26,34 +25,39 @@ def f32(x) -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class SolverConfig:
-    """MJX solver settings. Brax sets Newton with 1 iteration and 4 line-search steps for its
-    ant and humanoid; its walker2d and humanoidstandup keep the XML's settings."""
+class PhysicsConfig:
+    """The physics fields every MuJoCo task config starts with (see `_physics.py`)."""
 
-    iterations: int | None = 1
-    ls_iterations: int | None = 4
-    disable_euler_damp: bool = True
+    model: str = "gymnasium"  # "gymnasium": the authors' model files; "brax": Brax's versions
+    solver: str = "fast"  # "fast": the calibrated cheap setting; "exact": the model file's own
+    integrator: str | None = None  # "euler" | "rk4" | "implicitfast"; None: the setting's
+    solver_iterations: int | None = None  # Newton iterations; None: the setting's
+    solver_ls_iterations: int | None = None  # line-search steps; None: the setting's
+    contacts: str | None = None  # "model" | "floor" (robot-floor pairs only); None: the setting's
 
 
-def load_brax_model(asset: str, solver: SolverConfig):
-    """Loads one of Brax's MJCF models as an MJX-ready system with the given solver settings."""
-    sys = mjcf.load(epath.resource_path("brax") / "envs/assets" / asset)
-    replace: dict[str, Any] = {"opt.solver": mujoco.mjtSolver.mjSOL_NEWTON}
-    if solver.iterations is not None:
-        replace["opt.iterations"] = solver.iterations
-    if solver.ls_iterations is not None:
-        replace["opt.ls_iterations"] = solver.ls_iterations
-    if solver.disable_euler_damp:
-        replace["opt.disableflags"] = mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    return sys.tree_replace(replace)
+# Physics fields of `physics_for` and the task-config fields that override them.
+_OVERRIDE_FIELDS = (("integrator", "integrator"), ("iterations", "solver_iterations"),
+                    ("ls_iterations", "solver_ls_iterations"), ("contacts", "contacts"))
+
+
+def physics_fields(config) -> dict[str, Any]:
+    """The physics overrides of a task config, as keyword arguments of `physics_for`."""
+    return {name: getattr(config, field) for name, field in _OVERRIDE_FIELDS}
+
+
+def impl(data: mjx.Data):
+    """The fields MJX keeps on its JAX implementation (cinert, cfrc_ext, contacts)."""
+    return getattr(data, "_impl", data)
 
 
 class MjxTask(Env):
-    """A sparse-reward task on a Brax model, stepped with `mujoco.mjx` directly.
+    """A sparse-reward task on a MuJoCo model, stepped with `mujoco.mjx` directly.
 
-    `pipeline_state` is an `mjx.Data`. Brax's mjx pipeline additionally derives link
-    transforms and reformats contacts after every substep; the tasks read only `qpos` and
-    `qvel`, so they skip that work. The dynamics are the same `mjx.step` calls.
+    `robot` names the model file (`ant`, `walker2d`, `humanoid`, `humanoidstandup`), `model`
+    and `solver` choose its source and physics settings (see `_physics.py`), and the config's
+    `integrator`, `solver_iterations`, `solver_ls_iterations` and `contacts` override parts
+    of the setting. `pipeline_state` is an `mjx.Data`.
 
     Reset builds the start state from a template `mjx.Data` with the noisy `qpos`/`qvel`
     written in, without a `mjx.forward` pass: `mjx.step` recomputes every derived quantity
@@ -64,12 +68,15 @@ class MjxTask(Env):
     the template start steps bit for bit like `mjx.forward`'s output.
     """
 
-    def __init__(self, sys, n_frames: int, reset_noise_scale: float):
-        self.sys = sys
+    def __init__(self, robot: str, config):
+        self.physics = physics_for(robot, config.model, config.solver, **physics_fields(config))
+        self.mj_model = load_mj_model(robot, config.model, self.physics)
+        self.sys = mjx.put_model(self.mj_model)
+        n_frames, reset_noise_scale = config.n_frames, config.reset_noise_scale
         self._n_frames = n_frames
         self._reset_noise_scale = reset_noise_scale
-        self._template = mjx.make_data(sys)
-        ctrl_range = np.asarray(sys.actuator_ctrlrange, dtype=np.float32)
+        self._template = mjx.make_data(self.sys)
+        ctrl_range = np.asarray(self.mj_model.actuator_ctrlrange, dtype=np.float32)
         self._action_low, self._action_high = ctrl_range[:, 0], ctrl_range[:, 1]
 
     # -- Brax Env API -------------------------------------------------------------------

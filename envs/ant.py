@@ -13,20 +13,17 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from ._base import MjxTask, SolverConfig, f32, load_brax_model
+from ._base import MjxTask, PhysicsConfig, f32
 
 
 @dataclasses.dataclass(frozen=True)
-class AntConfig:
+class AntConfig(PhysicsConfig):
     goal: str = "distance"  # "height" | "speed" | "distance"
     threshold: float = 3.0  # torso z (m), |x-velocity| (m/s) or planar distance (m)
     healthy_z_range: tuple[float, float] = (0.2, 1.0)  # inclusive, as gymnasium's Ant-v4
     reset_noise_scale: float = 0.1  # qpos ~ U(±scale), qvel ~ N(0, scale)
     episode_length: int = 200
     n_frames: int = 5  # 5 × 0.01 s = 0.05 s per step
-    solver_iterations: int | None = 1  # Brax's mjx settings for the ant
-    solver_ls_iterations: int | None = 4
-    disable_euler_damp: bool = True  # Brax disables it for the ant and humanoid, keeps it for walker2d and humanoidstandup
 
 
 class AntGoal(MjxTask):
@@ -34,8 +31,7 @@ class AntGoal(MjxTask):
         if config.goal not in ("height", "speed", "distance"):
             raise ValueError(f"goal must be one of height, speed, distance; got {config.goal!r}")
         self.config = config
-        solver = SolverConfig(config.solver_iterations, config.solver_ls_iterations, config.disable_euler_damp)
-        super().__init__(load_brax_model("ant.xml", solver), config.n_frames, config.reset_noise_scale)
+        super().__init__("ant", config)
 
     def _noisy_start(self, key):
         key_q, key_v = jax.random.split(key)

@@ -1,23 +1,24 @@
-"""Random-policy calibration of the task suite, side by side with the authors' figures.
+"""Random-policy calibration of the task suite, side by side with the authors' tasks.
 
-For each task, a vmapped batch of `--episodes` environments (with the training wrappers)
-takes uniform random actions within the task's action bounds until every environment has
-finished its first episode. Only each environment's *first* episode is counted, so short
-episodes are not over-represented. For each task it records the mean return, the mean
-episode length and the fraction of episodes with any reward (any step with reward 1, or the
-goal reached for mountain car).
+For each task and physics setting (`--settings`, rows of SETTINGS), a vmapped batch of
+`--episodes` environments in the training wrappers takes uniform random actions within the
+task's action bounds until every environment has finished its first episode. Only each
+environment's *first* episode is counted, so short episodes are not over-represented. Each row
+gives the mean return, the mean episode length and the fraction of episodes with any reward
+(any step with reward 1, or the goal reached for mountain car), beside the same figures of the
+authors' tasks on gymnasium 0.29 (experiments/authors_tasks.py writes them to
+experiments/results/authors_reference.json), and names the figures outside the calibration
+goal: within 15% of the authors' figure, or within 0.03 where that figure is below 0.2.
 
     python experiments/calibrate_tasks.py                          # all tasks, writes docs/tasks.md
-    python experiments/calibrate_tasks.py --tasks ant_stand --out none
-    python experiments/calibrate_tasks.py --tasks ant_stand --override ant_stand:threshold=0.8
+    python experiments/calibrate_tasks.py --tasks ant_far --settings default,rk4-2-4 --out none
     python experiments/calibrate_tasks.py --tasks ant_stand --sweep ant_stand:0.7,0.8,0.9
     python experiments/calibrate_tasks.py --tasks ant_stand --rest ant_stand  # zero-action torso heights
-    python experiments/calibrate_tasks.py --reference 256   # also gymnasium's own v4 environments
 
-`--sweep` re-scores the same rollout at other thresholds. The threshold of a height, speed
-or distance task enters neither the dynamics nor the termination, and the random actions do
-not depend on the observation, so this is exactly what a separate run with
-`--override task:threshold=value` would give for the same seed (checkable with `--override`).
+`--sweep` re-scores the same rollout at other thresholds: the threshold of a height, speed or
+distance task enters neither the dynamics nor the termination, and the random actions do not
+depend on the observation, so this is what a run with `--override task:threshold=value` gives.
+Rollouts compile ahead in `--compile-workers` threads.
 
 The figures go into docs/tasks.md between `<!-- SECTION:begin -->` and `<!-- SECTION:end -->`
 markers (`--section`, default `calibration`); the rest of the file is left as it is.
@@ -29,6 +30,9 @@ import argparse
 import ast
 import dataclasses
 import datetime
+import functools
+import itertools
+import json
 import os
 import platform
 import re
@@ -41,26 +45,37 @@ import jax.numpy as jnp
 import numpy as np
 
 from relara_jax import envs
+from relara_jax.envs._physics import CANDIDATES, overrides_of
 
-AUTHORS_SOURCE = "the authors' gymnasium 0.29 implementation, 20 episodes"
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _bench_util import CompileAhead  # noqa: E402
 
-# Random-policy figures of the authors' own tasks (gymnasium 0.29, CPU MuJoCo, uniform random
-# actions, reward in {0, 1}; mountain car unscaled): mean return, mean episode length,
-# fraction of episodes with any reward.
-AUTHORS = {
-    "ant_stand": (5.05, 79.8, 0.95),
-    "ant_speed": (0.00, 79.8, 0.00),
-    "ant_far": (3.45, 79.8, 0.10),
-    "ant_very_far": (0.00, 79.8, 0.00),
-    "walker_keep": (0.00, 22.8, 0.00),
-    "humanoid_keep": (0.00, 200.0, 0.00),
-    "humanoid_stand": (8.30, 23.9, 1.00),
-    "mountain_car": (-33.15, 999.0, 0.00),
-}
+REFERENCE = os.path.join(os.path.dirname(__file__), "results", "authors_reference.json")
 
-# "Much" easier or harder than the authors' task.
-ANY_REWARD_GAP = 0.2
-LENGTH_GAP = 0.3
+
+def load_authors(path: str = REFERENCE) -> tuple[dict[str, tuple[float, float, float]], str]:
+    """The authors' tasks' random-policy figures (experiments/authors_tasks.py): per task the
+    mean return, mean episode length and fraction of episodes with any reward; and the source."""
+    with open(path) as f:
+        ref = json.load(f)
+    figures = {t: (r["mean_return"], r["mean_length"], r["any_reward"]) for t, r in ref["tasks"].items()}
+    episodes = min(r["episodes"] for r in ref["tasks"].values())
+    return figures, f"the authors' tasks on {ref['source']}, {episodes} episodes, measured {ref['date']}"
+
+
+AUTHORS, AUTHORS_SOURCE = load_authors()
+
+# The calibration goal: each figure within 15% of the authors', or within 0.03 where the
+# authors' figure is near zero (below 0.2 in magnitude).
+RELATIVE_GAP = 0.15
+ABSOLUTE_GAP = 0.03
+NEAR_ZERO = 0.2
+
+
+def within(ours: float, theirs: float) -> bool:
+    if abs(theirs) < NEAR_ZERO:
+        return abs(ours - theirs) <= ABSOLUTE_GAP
+    return abs(ours - theirs) <= RELATIVE_GAP * abs(theirs)
 
 
 @dataclasses.dataclass
@@ -76,16 +91,26 @@ class Result:
     terminated_high: float  # fraction that terminated with the torso above the healthy range
     sweep: dict[float, tuple[float, float]] = dataclasses.field(default_factory=dict)  # thr -> (return, any)
 
-    def flags(self) -> str:
+    def misses(self) -> list[str]:
+        """The figures outside the calibration goal (empty when all three are within it)."""
         if self.task not in AUTHORS:
-            return ""
-        _, length, any_reward = AUTHORS[self.task]
-        out = []
-        if abs(self.any_reward - any_reward) > ANY_REWARD_GAP:
-            out.append("easier" if self.any_reward > any_reward else "harder")
-        if abs(self.mean_length - length) > LENGTH_GAP * length:
-            out.append("longer episodes" if self.mean_length > length else "shorter episodes")
-        return ", ".join(out)
+            return []
+        ours = (self.mean_return, self.mean_length, self.any_reward)
+        names = ("return", "length", "any reward")
+        return [n for n, o, t in zip(names, ours, AUTHORS[self.task], strict=True) if not within(o, t)]
+
+    def flags(self) -> str:
+        return ", ".join(self.misses()) or "within"
+
+
+# Physics settings to calibrate: `default` is model=gymnasium solver=fast, `exact` and `brax`
+# the two references, and the rest the candidates the fast setting was chosen from.
+SETTINGS = {
+    "default": {},
+    "exact": {"solver": "exact"},
+    "brax": {"model": "brax"},
+    **{name: overrides_of(physics) for name, physics in CANDIDATES.items()},
+}
 
 
 def torso_height(env, data):
@@ -93,7 +118,17 @@ def torso_height(env, data):
     return env.torso_height(data) if hasattr(env, "torso_height") else data.qpos[2]
 
 
-def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], label: str) -> Result:
+def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], label: str, compiled=None) -> Result:
+    """Runs the rollout (compiled by `compile_rollout` unless given) and summarises it."""
+    compiled = compiled or compile_rollout(env, episodes, seed, sweep)
+    start = time.time()
+    out = jax.device_get(compiled(jax.random.PRNGKey(seed)))
+    return summarize(task, env, episodes, sweep, label, out, time.time() - start)
+
+
+def compile_rollout(env, episodes: int, seed: int, sweep: list[float]):
+    """The compiled rollout: `episodes` envs of `env` in the training wrappers, uniform random
+    actions, until every env has ended its first episode."""
     episode_length = env.config.episode_length
     wrapped = envs.wrap_for_training(env, episode_length, num_envs=episodes)
     low, high = (jnp.asarray(b) for b in env.action_bounds)
@@ -131,10 +166,11 @@ def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], labe
         carry, _ = jax.lax.scan(body, carry0, keys)
         return carry[1:]
 
-    start = time.time()
-    out = jax.device_get(jax.jit(rollout)(jax.random.PRNGKey(seed)))
+    return jax.jit(rollout).lower(jax.random.PRNGKey(seed)).compile()
+
+
+def summarize(task: str, env, episodes: int, sweep: list[float], label: str, out, seconds: float) -> Result:
     finished, ret, length, success, term, final_z, alt_ret, alt_any = out
-    seconds = time.time() - start
     # The time limit ends every first episode within episode_length steps.
     assert finished.all(), f"{task}: {int((~finished).sum())} envs did not finish an episode"
     if task == "mountain_car":
@@ -177,77 +213,6 @@ def rest_heights(task: str, env, episodes: int, seed: int, steps: int = 400) -> 
     )
 
 
-# The authors' task definitions on gymnasium's own environments (CPU MuJoCo): the environment
-# id and the reward condition, read from the data after the step.
-GYM_TASKS = {
-    "ant_stand": ("Ant-v4", lambda d, info: d.qpos[2] >= 0.9),
-    "ant_speed": ("Ant-v4", lambda d, info: abs(info["x_velocity"]) > 4.0),
-    "ant_far": ("Ant-v4", lambda d, info: np.linalg.norm(d.qpos[:2]) >= 3.0),
-    "ant_very_far": ("Ant-v4", lambda d, info: np.linalg.norm(d.qpos[:2]) >= 4.0),
-    "walker_keep": ("Walker2d-v4", lambda d, info: d.qpos[1] >= 1.3),
-    "humanoid_keep": ("HumanoidStandup-v4", lambda d, info: d.qpos[2] >= 0.2),
-    "humanoid_stand": ("Humanoid-v4", lambda d, info: d.qpos[2] >= 1.3),
-    "mountain_car": ("MountainCarContinuous-v0", None),
-}
-GYM_Z_HIGH = {"Ant-v4": 1.0, "Walker2d-v4": 2.0, "Humanoid-v4": 2.0}
-
-
-def gym_calibrate(task: str, episodes: int, seed: int) -> Result:
-    """The same figures from gymnasium's v4 environments with the authors' sparse conditions."""
-    import gymnasium as gym
-
-    env_id, condition = GYM_TASKS[task]
-    max_steps = 999 if task == "mountain_car" else 200
-    env = gym.make(env_id, max_episode_steps=max_steps)
-    start = time.time()
-    rets, lengths, anys, terms, highs = [], [], [], [], []
-    for i in range(episodes):
-        env.reset(seed=seed * 1_000_000 + i)
-        env.action_space.seed(seed * 1_000_000 + i)
-        ret, length, hit, done, term = 0.0, 0, False, False, False
-        while not done:
-            _, reward, term, trunc, info = env.step(env.action_space.sample())
-            r = float(reward) if condition is None else float(condition(env.unwrapped.data, info))
-            ret, length, hit = ret + r, length + 1, hit or (r > 0 if condition else term)
-            done = term or trunc
-        z = env.unwrapped.data.qpos[1 if env_id == "Walker2d-v4" else 2] if condition else 0.0
-        rets.append(ret), lengths.append(length), anys.append(hit), terms.append(term)
-        highs.append(term and env_id in GYM_Z_HIGH and z >= GYM_Z_HIGH[env_id])
-    env.close()
-    return Result(f"{task} (gymnasium {env_id})", task, episodes, float(np.mean(rets)), float(np.mean(lengths)),
-                  float(np.mean(anys)), time.time() - start, float(np.mean(terms)), float(np.mean(highs)))
-
-
-def gym_rest_heights(env_id: str, episodes: int, seed: int, steps: int = 400) -> str:
-    """Torso height of gymnasium's model under zero actions (termination ignored)."""
-    import gymnasium as gym
-
-    env = gym.make(env_id).unwrapped
-    index = 1 if env_id == "Walker2d-v4" else 2
-    z0, z200, z_end, z_max = [], [], [], []
-    for i in range(episodes):
-        env.reset(seed=seed * 1_000_000 + i)
-        z0.append(env.data.qpos[index])
-        zs = []
-        for _ in range(steps):
-            env.step(np.zeros(env.action_space.shape))
-            zs.append(env.data.qpos[index])
-        z200.append(zs[199]), z_end.append(zs[-1]), z_max.append(max(zs))
-    env.close()
-    return (
-        f"gymnasium {env_id}: zero actions, {episodes} episodes, {steps} steps: start z {np.mean(z0):.3f}; "
-        f"z after 200 steps {np.mean(z200):.3f} ± {np.std(z200):.3f}, after {steps} steps "
-        f"{np.mean(z_end):.3f} ± {np.std(z_end):.3f}; max z over the rollout {np.max(z_max):.3f}"
-    )
-
-
-def gymnasium_version() -> str:
-    import gymnasium
-    import mujoco
-
-    return f"{gymnasium.__version__} (MuJoCo {mujoco.__version__})"
-
-
 def parse_overrides(items: list[str]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for item in items:
@@ -280,7 +245,7 @@ def fmt(x: float) -> str:
 def table(results: list[Result]) -> str:
     lines = [
         "| task | episodes | mean return (ours / authors') | mean episode length (ours / authors') "
-        "| episodes with any reward (ours / authors') | terminated (above the z range) | much easier or harder? |",
+        "| episodes with any reward (ours / authors') | terminated (above the z range) | outside the goal |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -289,7 +254,7 @@ def table(results: list[Result]) -> str:
         lines.append(
             f"| `{r.label}` | {r.episodes} | {fmt(r.mean_return)} / {theirs[0]} | {r.mean_length:.1f} / {theirs[1]} "
             f"| {fmt(r.any_reward)} / {theirs[2]} | {fmt(r.terminated)} ({fmt(r.terminated_high)}) "
-            f"| {r.flags() or 'no'} |"
+            f"| {r.flags()} |"
         )
     return "\n".join(lines)
 
@@ -333,11 +298,17 @@ def main(argv: list[str] | None = None) -> None:
                         help="also score the same rollout at these thresholds (MJX tasks)")
     parser.add_argument("--rest", default="", metavar="TASKS",
                         help="comma-separated tasks whose torso height under zero actions is also reported")
-    parser.add_argument("--reference", type=int, default=0, metavar="N",
-                        help="also run N episodes of each task on gymnasium's own v4 environments")
+    parser.add_argument("--compile-workers", type=int, default=1, help="threads that compile rollouts ahead")
+    parser.add_argument("--settings", default="default,exact,brax",
+                        help=f"comma-separated physics settings, each a row per task; choices: {', '.join(SETTINGS)}")
     args = parser.parse_args(argv)
 
     tasks = envs.names() if args.tasks == "all" else args.tasks.split(",")
+    settings = args.settings.split(",")
+    unknown = sorted(set(settings) - set(SETTINGS)) + sorted(set(tasks) - set(envs.names()))
+    if unknown:
+        raise SystemExit(f"unknown setting(s) or task(s) {unknown}; settings: {', '.join(SETTINGS)}; "
+                         f"tasks: {', '.join(envs.names())}")
     overrides, sweeps = parse_overrides(args.override), parse_sweeps(args.sweep)
     for task in list(overrides) + list(sweeps):
         if task not in tasks:
@@ -345,10 +316,21 @@ def main(argv: list[str] | None = None) -> None:
 
     results, rest_lines, rested = [], [], set()
     rest_tasks = set(filter(None, args.rest.split(",")))
-    for task in tasks:
-        env = envs.make(task, **overrides.get(task, {}))
-        label = task + "".join(f", {k}={v}" for k, v in overrides.get(task, {}).items())
-        result = calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label)
+    rows = []  # (task, label, env)
+    for task, setting in itertools.product(tasks, settings):
+        if task == "mountain_car" and setting != settings[0]:
+            continue  # no physics settings
+        physics = {} if task == "mountain_car" else SETTINGS[setting]
+        env = envs.make(task, **physics, **overrides.get(task, {}))
+        label = task + ("" if task == "mountain_car" else f" ({setting})")
+        label += "".join(f", {k}={v}" for k, v in overrides.get(task, {}).items())
+        rows.append((task, label, env))
+    ahead = CompileAhead([functools.partial(compile_rollout, env, args.episodes, args.seed, sweeps.get(task, []))
+                          for task, _, env in rows], workers=args.compile_workers)
+    for index, (task, label, env) in enumerate(rows):
+        compiled, compile_s = ahead.get(index)
+        result = calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label, compiled)
+        result.seconds += compile_s
         results.append(result)
         print(f"{label}: return {result.mean_return:.2f}, length {result.mean_length:.1f}, "
               f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
@@ -361,17 +343,6 @@ def main(argv: list[str] | None = None) -> None:
             rested.add(model)
             rest_lines.append(rest_heights(task, env, args.episodes, args.seed))
             print("  " + rest_lines[-1], flush=True)
-        if args.reference:
-            ref = gym_calibrate(task, args.reference, args.seed)
-            results.append(ref)
-            print(f"{ref.label}: return {ref.mean_return:.2f}, length {ref.mean_length:.1f}, "
-                  f"any reward {ref.any_reward:.2f}; terminated {ref.terminated:.2f} "
-                  f"(above the healthy range {ref.terminated_high:.2f})  ({ref.seconds:.0f} s)", flush=True)
-            env_id = GYM_TASKS[task][0]
-            if task in rest_tasks and env_id in GYM_Z_HIGH and env_id not in rested:
-                rested.add(env_id)
-                rest_lines.append(gym_rest_heights(env_id, min(args.reference, 32), args.seed))
-                print("  " + rest_lines[-1], flush=True)
 
     main_table = table(results)
     print()
@@ -389,9 +360,6 @@ def main(argv: list[str] | None = None) -> None:
             f"{device.platform.upper()} ({platform.machine()}, {os.cpu_count()} cores), "
             f"jax {jax.__version__}, seed {args.seed}. Each task: {args.episodes} environments, "
             "uniform random actions, the first episode of each environment counted. "
-            + (f"Rows marked gymnasium: {args.reference} episodes of gymnasium {gymnasium_version()}'s own v4 "
-               "environments (CPU MuJoCo) with the same sparse conditions and uniform random actions. "
-               if args.reference else "")
             + f"Authors' figures: {AUTHORS_SOURCE}.",
             "",
             main_table,

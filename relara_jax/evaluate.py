@@ -504,7 +504,7 @@ def main(argv: list[str]) -> int:
     s = setup(config)
     is_mjx = hasattr(s.task, "sys")
     if opts["render"] and is_mjx:
-        render.check_backend(s.task.sys.mj_model)  # a missing GL backend fails before anything compiles
+        render.check_backend(s.task.mj_model)  # a missing GL backend fails before anything compiles
     axes = None
     if opts["reward_map"]:
         axes = default_slice(s) if opts["dims"] is None else custom_slice(s, opts["dims"], opts["ranges"])
@@ -539,7 +539,7 @@ def main(argv: list[str]) -> int:
                 count = int(live.sum())  # the start state, then each step of the episode
                 idx = render.subsample(count, opts["max_frames"])
                 if is_mjx:
-                    images = render.render_qpos(s.task.sys.mj_model, frames["qpos"][i][:count][idx],
+                    images = render.render_qpos(s.task.mj_model, frames["qpos"][i][:count][idx],
                                                 opts["width"], opts["height"], opts["camera"])
                 else:
                     images = render.render_mountain_car(frames["obs"][i][:count, 0][idx], s.task.config,

@@ -108,11 +108,17 @@ def forward(name: str):
 @functools.cache
 def kinematics(name: str):
     """jitted mjx.kinematics (body positions from qpos; much cheaper to compile than forward)."""
-    sys = compiled(name).env.sys
+    return kinematics_of(compiled(name))
+
+
+@functools.cache
+def kinematics_of(c: Compiled):
+    """jitted mjx.kinematics of a compiled env."""
+    sys = c.env.sys
     return jax.jit(lambda d: mjx.kinematics(sys, d))
 
 
 def body_id(env, name: str) -> int:
     import mujoco
 
-    return mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+    return mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)

@@ -162,26 +162,36 @@ def test_formatting_helpers():
     assert table.splitlines() == ["| a | b |", "|---|---|", "| 1 | x\\|y |"]
 
 
-# -- the physics benchmark's plan (no physics is run) -----------------------------------------------
+# -- the physics benchmark (no physics is run) ------------------------------------------------------
 
 
-def test_bench_physics_plan_orders_the_work(capsys):
+def _bench_physics():
     path = os.path.join(os.path.dirname(_PATH), "bench_physics.py")
     spec = importlib.util.spec_from_file_location("bench_physics", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    assert bench.main(["--dry-run", "--skip-flags"]) == 0
-    prefixes = ("1:", "2:", "3:", "info:", "solver:", "traj:", "flags[")
-    ids = [line for line in capsys.readouterr().out.splitlines() if line.startswith(prefixes)]
-    rollouts = [i for i in ids if i[0] in "123"]
-    assert rollouts[:2] == ["1:ours:ant_far:default:b1", "1:stock:ant:default:b1"]
-    tasks = bench.mjx_tasks()
-    assert "mountain_car" not in tasks
-    for task in tasks:
-        for b in bench.DEFAULT_BATCHES:
-            assert sum(i.split(":")[2] == task and i.endswith(f":b{b}") for i in rollouts) == 1
-    # phases never go backwards, and the solver experiments come after the main tables
-    phases = [i.split(":")[0] for i in ids if not i.startswith("info")]
-    order = {"1": 0, "2": 1, "3": 2, "solver": 3, "traj": 3}
-    assert [order[p] for p in phases] == sorted(order[p] for p in phases)
-    assert any(i.startswith("traj:ours:walker_keep:itX-lsX") for i in ids)
+    return bench
+
+
+def test_bench_physics_refuses_unknown_robots_and_candidates(capsys):
+    bench = _bench_physics()
+    for argv in (["--robots", "ant,cheetah"], ["--candidates", "rk4-9-9"]):
+        with pytest.raises(SystemExit):
+            bench.parse_args(argv)
+        err = capsys.readouterr().err
+        assert "unknown robot(s) or candidate(s)" in err and "walker2d" in err and "rk4-2-4" in err
+
+
+def test_bench_physics_table_compares_each_row_with_stock_brax_at_its_batch():
+    bench = _bench_physics()
+    rows = [
+        {"robot": "ant", "setting": "stock Brax", "env": "ant", "batch": 2048, "ms_per_step": 2.0, "steps_per_s": 1.024e6, "compile_s": 9},
+        {"robot": "ant", "setting": "fast", "env": "ant_far", "batch": 2048, "ms_per_step": 5.0, "steps_per_s": 4.1e5, "compile_s": 20},
+        {"robot": "ant", "setting": "exact", "env": "ant_far", "batch": 2048, "error": "skipped: time budget"},
+        {"trainer": "ant_far", "model": "gymnasium", "iteration_ms": 24.0, "steps_per_s": 8.5e4},
+        {"trainer": "ant_far", "model": "brax", "iteration_ms": 20.0, "steps_per_s": 1.0e5},
+    ]
+    text = bench.render({"card": "H100", "date": "2026-12-22", "versions": {"jax": "0.11"}, "rows": rows}, "python x")
+    assert "| ant_far | fast | 2,048 | 5 | 410k | 2.50 | 20 |" in text
+    assert "| ant_far | exact | 2,048 | skipped: time budget | – | – | – |" in text
+    assert "| ant_far | gymnasium | 24.00 | 85k | 1.20 |" in text

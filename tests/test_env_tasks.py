@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _env_fixtures import body_id, compiled, kinematics
+from _env_fixtures import body_id, compiled, kinematics, kinematics_of
 
 F32 = np.float32
 
@@ -47,39 +47,44 @@ def test_height_reward_is_one_exactly_at_and_above_threshold(name, threshold):
     np.testing.assert_array_equal(c.reward(before, after), expected)
 
 
-WALKER_Z0 = F32(1.25)  # Brax's walker2d puts its root slide joints at the torso, 1.25 m up
+# Gymnasium's walker2d gives its rootz joint ref 1.25, so qpos[1] is the torso height; Brax's
+# puts the joint at the torso (1.25 m up) without a reference, so qpos[1] is the height change.
+WALKER_OFFSET = {"gymnasium": F32(0.0), "brax": F32(1.25)}
+WALKER_MODELS = list(WALKER_OFFSET)
 
 
-def qpos1_for(height):
-    """A walker qpos[1] whose float32 torso height qpos[1] + 1.25 is exactly float32(height)."""
-    q = F32(height) - WALKER_Z0
+def qpos1_for(height, offset):
+    """A walker qpos[1] whose float32 torso height qpos[1] + offset is exactly float32(height)."""
+    q = F32(height) - offset
     for _ in range(8):
-        if F32(q + WALKER_Z0) == F32(height):
+        if F32(q + offset) == F32(height):
             return q
-        q = up(q) if F32(q + WALKER_Z0) < F32(height) else down(q)
+        q = up(q) if F32(q + offset) < F32(height) else down(q)
     raise AssertionError(height)
 
 
-def test_walker_reward_uses_torso_height_at_threshold():
-    c = compiled("walker_keep")
-    assert F32(c.env.torso_height(c.data(np.zeros(9)))) == WALKER_Z0
+@pytest.mark.parametrize("model", WALKER_MODELS)
+def test_walker_reward_uses_torso_height_at_threshold(model):
+    c, offset = compiled("walker_keep", model=model), WALKER_OFFSET[model]
+    assert F32(c.env.torso_height(c.data(np.zeros(9)))) == offset
 
     heights = [down(1.3), F32(1.3), up(1.3), F32(1.25), F32(1.35)]
-    qs = [qpos1_for(h) for h in heights]
+    qs = [qpos1_for(h, offset) for h in heights]
     before = qpos_batch(c, [{} for _ in qs])
     after = qpos_batch(c, [{1: q} for q in qs])
     np.testing.assert_array_equal(c.reward(before, after), [0, 1, 1, 0, 1])
-    # qpos[1] alone (the height *change* in Brax's walker) is not the reward's quantity.
-    after = qpos_batch(c, [{1: 1.31}, {1: 0.06}, {1: 0.04}])
-    np.testing.assert_array_equal(c.reward(before[:3], after), [1, 1, 0])
+    if model == "brax":  # qpos[1] alone (the height *change* in Brax's walker) is not the reward's quantity.
+        after = qpos_batch(c, [{1: 1.31}, {1: 0.06}, {1: 0.04}])
+        np.testing.assert_array_equal(c.reward(before[:3], after), [1, 1, 0])
 
 
-def test_walker_torso_height_is_the_torso_world_height():
-    c = compiled("walker_keep")
-    fwd = kinematics("walker_keep")
+@pytest.mark.parametrize("model", WALKER_MODELS)
+def test_walker_torso_height_is_the_torso_world_height(model):
+    c, offset = compiled("walker_keep", model=model), WALKER_OFFSET[model]
+    fwd = kinematics_of(c)
     torso = body_id(c.env, "torso")
     for dz in (-0.4, 0.0, 0.1, 0.5):
-        d = fwd(c.data(qpos_batch(c, [{1: dz, 2: 0.3}])[0]))
+        d = fwd(c.data(qpos_batch(c, [{1: 1.25 - offset + dz, 2: 0.3}])[0]))
         assert float(c.env.torso_height(d)) == pytest.approx(float(d.xpos[torso, 2]), abs=1e-6)
         assert float(d.xpos[torso, 2]) == pytest.approx(1.25 + dz, abs=1e-6)
 
@@ -158,7 +163,7 @@ def _spec_reward(name, before, after) -> float:
     if name == "ant_very_far":
         return float(np.hypot(qa[0], qa[1]) >= 4.0)
     if name == "walker_keep":
-        return float(qa[1] + 1.25 >= F32(1.3))
+        return float(qa[1] + WALKER_OFFSET["gymnasium"] >= F32(1.3))
     if name == "humanoid_keep":
         return float(qa[2] >= F32(0.2))
     if name == "humanoid_stand":
@@ -168,12 +173,13 @@ def _spec_reward(name, before, after) -> float:
 
 REAL_STEPS = {
     # task: [(qpos changes, qvel changes, expected reward, expected done)]
-    # (The low case is upside down, legs in the air: only the ant's feet touch the floor.)
-    "ant_stand": [({2: 0.97}, {}, 1, 0), ({2: 0.85}, {}, 0, 0), ({2: 1.3}, {}, 1, 1), ({2: 0.1, 3: 0.0, 4: 1.0}, {}, 0, 1)],
+    # (The low case starts the torso, a 0.25 m sphere, 0.1 m up: gymnasium's floor pushes it back
+    # above the 0.2 m bound within the step, so the ant does not sink through the floor.)
+    "ant_stand": [({2: 0.97}, {}, 1, 0), ({2: 0.85}, {}, 0, 0), ({2: 1.3}, {}, 1, 1), ({2: 0.1, 3: 0.0, 4: 1.0}, {}, 0, 0)],
     "ant_speed": [({2: 0.9}, {0: 5.0}, 1, 0), ({2: 0.9}, {0: -5.0}, 1, 0), ({2: 0.9}, {0: 3.0}, 0, 0)],
     "ant_far": [({0: 2.5, 1: 2.5}, {}, 1, 0), ({0: 2.0, 1: 2.0}, {}, 0, 0)],
     "ant_very_far": [({0: -4.2}, {}, 1, 0), ({0: 3.5}, {}, 0, 0)],
-    "walker_keep": [({1: 0.1}, {}, 1, 0), ({1: 0.0}, {}, 0, 0), ({1: -0.6}, {}, 0, 1), ({2: 1.2}, {}, 0, 1)],
+    "walker_keep": [({1: 1.35}, {}, 1, 0), ({1: 1.25}, {}, 0, 0), ({1: 0.65}, {}, 0, 1), ({2: 1.2}, {}, 0, 1)],
     "humanoid_keep": [({}, {}, 0, 0), ({2: 0.3}, {}, 1, 0), ({2: 3.0}, {}, 1, 0)],
     "humanoid_stand": [({}, {}, 1, 0), ({2: 1.25}, {}, 0, 0), ({2: 0.5}, {}, 0, 1)],
 }
@@ -216,12 +222,13 @@ def test_ant_terminates_outside_inclusive_height_range_or_non_finite(name):
     np.testing.assert_array_equal(c.terminated(q, v), [1, 1, 1, 1, 0])
 
 
-def test_walker_terminates_outside_open_height_and_angle_ranges():
-    c = compiled("walker_keep")
+@pytest.mark.parametrize("model", WALKER_MODELS)
+def test_walker_terminates_outside_open_height_and_angle_ranges(model):
+    c, offset = compiled("walker_keep", model=model), WALKER_OFFSET[model]
     hs = _grid(0.8, 2.0)
-    # Torso heights are reached through qpos[1] = height - 1.25; the bounds and their
+    # Torso heights are reached through qpos[1] = height - offset; the bounds and their
     # neighbouring floats exactly.
-    q1 = [F32(h) - WALKER_Z0 for h in hs[:-6]] + [qpos1_for(h) for h in hs[-6:]]
+    q1 = [F32(h) - offset for h in hs[:-6]] + [qpos1_for(h, offset) for h in hs[-6:]]
     qpos = qpos_batch(c, [{1: q} for q in q1])
     heights = np.asarray(jax.vmap(c.env.torso_height)(jax.vmap(c.data)(qpos)))
     np.testing.assert_array_equal(heights[-6:], hs[-6:])

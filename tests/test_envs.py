@@ -13,10 +13,11 @@ from _env_fixtures import MJX_TASKS, aval_differences, avals, compiled, forward,
 from relara_jax import envs
 
 # Observation sizes from the spec: ant qpos[2:] (13) + qvel (14) + 2; walker qpos[1:] (8) +
-# qvel (9) + 2; humanoid qpos[2:] (22) + qvel (23); mountain car (position, velocity).
+# qvel (9) + 2; humanoid qpos[2:] (22) + qvel (23) + cinert (14 x 10) + cvel (14 x 6) +
+# qfrc_actuator (23) + cfrc_ext (14 x 6), as gymnasium's v4 humanoids; mountain car (position, velocity).
 OBS_SIZE = {
     "ant_stand": 29, "ant_speed": 29, "ant_far": 29, "ant_very_far": 29,
-    "walker_keep": 19, "humanoid_keep": 45, "humanoid_stand": 45, "mountain_car": 2,
+    "walker_keep": 19, "humanoid_keep": 376, "humanoid_stand": 376, "mountain_car": 2,
 }
 ACTION_SIZE = {
     "ant_stand": 8, "ant_speed": 8, "ant_far": 8, "ant_very_far": 8,
@@ -40,8 +41,10 @@ def expected_obs(name: str, env, before, after) -> np.ndarray:
         return np.concatenate([qa[2:], va, [goal, env.config.threshold]])
     if name == "walker_keep":
         z = float(env.torso_height(after))
-        return np.concatenate([[z], qa[2:], va, [z, 1.3]])
-    return np.concatenate([qa[2:], va])
+        return np.concatenate([[z], qa[2:], np.clip(va, -10, 10), [z, 1.3]])
+    inner = after._impl
+    return np.concatenate([qa[2:], va, np.ravel(inner.cinert), np.ravel(after.cvel), after.qfrc_actuator,
+                           np.ravel(inner.cfrc_ext)])
 
 
 @pytest.mark.parametrize("name", envs.names())

@@ -34,7 +34,7 @@ s = evaluate.setup(config)
 actors = jax.vmap(lambda k: s.policy.init(k)[0])(jax.random.split(jax.random.PRNGKey(0), 2))
 stats, frames = evaluate.evaluate_actors(s, actors, episodes=1, record=True)
 count = int(frames["live"][1].sum())
-images = render.render_qpos(s.task.sys.mj_model, frames["qpos"][1][:count], width=160, height=120)
+images = render.render_qpos(s.task.mj_model, frames["qpos"][1][:count], width=160, height=120)
 np.save(sys.argv[1], images)
 render.write_video(sys.argv[2], images, fps=1.0 / s.task.dt)
 """

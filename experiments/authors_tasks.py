@@ -1,0 +1,106 @@
+"""Random-policy figures of the authors' tasks, measured on gymnasium's own environments.
+
+The authors build their sparse tasks on gymnasium 0.29's MuJoCo `*-v4` environments (CPU
+MuJoCo) and replace the reward by 1 when the task condition holds after the step. This
+script runs those environments with uniform random actions and the authors' conditions, and
+writes each task's mean return, mean episode length and fraction of episodes with any reward
+to a JSON file that `experiments/calibrate_tasks.py` reads as the reference.
+
+It imports neither jax nor this package, so it runs in an environment that has only
+gymnasium 0.29 and its MuJoCo:
+
+    python -m venv /tmp/gym29 && /tmp/gym29/bin/pip install "gymnasium[mujoco]==0.29.1" "mujoco==2.3.7" "numpy<2"
+    /tmp/gym29/bin/python experiments/authors_tasks.py --episodes 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import time
+
+import numpy as np
+
+# The authors' conditions on gymnasium's v4 environments, read from the data after the step.
+TASKS = {
+    "ant_stand": ("Ant-v4", lambda d, info: d.qpos[2] >= 0.9),
+    "ant_speed": ("Ant-v4", lambda d, info: abs(info["x_velocity"]) > 4.0),
+    "ant_far": ("Ant-v4", lambda d, info: np.linalg.norm(d.qpos[:2]) >= 3.0),
+    "ant_very_far": ("Ant-v4", lambda d, info: np.linalg.norm(d.qpos[:2]) >= 4.0),
+    "walker_keep": ("Walker2d-v4", lambda d, info: d.qpos[1] >= 1.3),
+    "humanoid_keep": ("HumanoidStandup-v4", lambda d, info: d.qpos[2] >= 0.2),
+    "humanoid_stand": ("Humanoid-v4", lambda d, info: d.qpos[2] >= 1.3),
+    "mountain_car": ("MountainCarContinuous-v0", None),
+}
+DEFAULT_OUT = "experiments/results/authors_reference.json"
+
+
+def run_task(task: str, episodes: int, seed: int) -> dict:
+    """Uniform random actions; each episode starts from `reset(seed=seed * 1e6 + i)`."""
+    import gymnasium as gym
+
+    env_id, condition = TASKS[task]
+    env = gym.make(env_id, max_episode_steps=999 if task == "mountain_car" else 200)
+    start = time.time()
+    returns, lengths, hits, terminations = [], [], [], []
+    for i in range(episodes):
+        env.reset(seed=seed * 1_000_000 + i)
+        env.action_space.seed(seed * 1_000_000 + i)
+        ret, length, hit, done, terminated = 0.0, 0, False, False, False
+        while not done:
+            _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+            r = float(reward) if condition is None else float(condition(env.unwrapped.data, info))
+            # Mountain car's only positive signal is reaching the goal, which terminates.
+            ret, length, hit = ret + r, length + 1, hit or (terminated if condition is None else r > 0)
+            done = terminated or truncated
+        returns.append(ret), lengths.append(length), hits.append(hit), terminations.append(terminated)
+    env.close()
+    n = len(returns)
+    return {
+        "env_id": env_id,
+        "episodes": n,
+        "mean_return": float(np.mean(returns)),
+        "return_se": float(np.std(returns, ddof=1) / np.sqrt(n)),
+        "mean_length": float(np.mean(lengths)),
+        "length_se": float(np.std(lengths, ddof=1) / np.sqrt(n)),
+        "any_reward": float(np.mean(hits)),
+        "terminated": float(np.mean(terminations)),
+        "seconds": time.time() - start,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    import gymnasium
+    import mujoco
+
+    tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
+    unknown = sorted(set(tasks) - set(TASKS))
+    if unknown:
+        raise SystemExit(f"unknown task(s) {unknown}; valid names: {', '.join(TASKS)}")
+    results = {}
+    for task in tasks:
+        results[task] = run_task(task, args.episodes, args.seed)
+        r = results[task]
+        print(f"{task} ({r['env_id']}): return {r['mean_return']:.2f} ± {r['return_se']:.2f}, "
+              f"length {r['mean_length']:.1f}, any reward {r['any_reward']:.3f}  ({r['seconds']:.0f} s)", flush=True)
+    out = {
+        "source": f"gymnasium {gymnasium.__version__}, MuJoCo {mujoco.__version__}, CPU ({platform.machine()})",
+        "date": datetime.date.today().isoformat(),
+        "seed": args.seed,
+        "tasks": results,
+    }
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
