@@ -10,14 +10,19 @@ STAMP := $(VENV)/.relara-installed
 
 install: $(STAMP) render-deps
 
+# With an NVIDIA GPU (nvidia-smi lists one) the CUDA build of jax comes too (the `cuda` extra).
+EXTRAS := $(shell nvidia-smi -L >/dev/null 2>&1 && echo dev,cuda || echo dev)
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[dev]"
+	@case "$(EXTRAS)" in *cuda*) echo "nvidia-smi sees a GPU: installing the CUDA build of jax (the cuda extra)";; esac
+	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
 	@touch $(STAMP)
 
+# env=ant_far unless ARGS names a task (env=) or a run to resume (resume=).
+TRAIN_TASK := $(if $(filter env=% resume=%,$(ARGS)),,env=ant_far)
 train: $(STAMP)
-	$(PY) -m relara_jax.train env=ant_far $(ARGS)
+	$(PY) -m relara_jax.train $(TRAIN_TASK) $(ARGS)
 
 # Two workers, one test file each at a time: files keep their shared compiled functions.
 PYTEST_WORKERS ?= 2

@@ -16,7 +16,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from ._physics import load_mj_model, physics_for
+from ._physics import check_settings, load_mj_model, physics_for
 
 
 def f32(x) -> jax.Array:
@@ -34,6 +34,10 @@ class PhysicsConfig:
     solver_iterations: int | None = None  # Newton iterations; None: the setting's
     solver_ls_iterations: int | None = None  # line-search steps; None: the setting's
     contacts: str | None = None  # "model" | "floor" (robot-floor pairs only); None: the setting's
+
+    def __post_init__(self):
+        # Refused when the config is made, before any model loads or anything compiles.
+        check_settings(self.model, self.solver, **physics_fields(self))
 
 
 # Physics fields of `physics_for` and the task-config fields that override them.

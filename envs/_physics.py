@@ -92,23 +92,28 @@ def check_choice(name: str, value, choices) -> None:
         raise ValueError(f"{name} must be one of {', '.join(map(str, choices))}; got {value!r}")
 
 
-def physics_for(robot: str, model: str, solver: str, **overrides) -> Physics:
-    """The setting for `robot` under `model` and `solver`, with non-None `overrides` applied."""
+def check_settings(model: str, solver: str, integrator=None, iterations=None, ls_iterations=None,
+                   contacts=None) -> None:
+    """Refuses a value that is not one of its choices, in one line that names them."""
     check_choice("model", model, MODELS)
     check_choice("solver", solver, SOLVERS)
+    if integrator is not None:
+        check_choice("integrator", integrator, tuple(INTEGRATORS))
+    if contacts is not None:
+        check_choice("contacts", contacts, CONTACTS)
+    for name, value in (("iterations", iterations), ("ls_iterations", ls_iterations)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"solver_{name} must be a positive integer or None; got {value!r}")
+
+
+def physics_for(robot: str, model: str, solver: str, **overrides) -> Physics:
+    """The setting for `robot` under `model` and `solver`, with non-None `overrides` applied."""
+    check_settings(model, solver, **overrides)
     if solver == "exact":
         base = Physics()
     else:
         base = (FAST if model == "gymnasium" else _BRAX_FAST)[robot]
-    physics = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
-    if physics.integrator is not None:
-        check_choice("integrator", physics.integrator, tuple(INTEGRATORS))
-    check_choice("contacts", physics.contacts, CONTACTS)
-    for name in ("iterations", "ls_iterations"):
-        value = getattr(physics, name)
-        if value is not None and (not isinstance(value, int) or value < 1):
-            raise ValueError(f"solver_{name} must be a positive integer or None; got {value!r}")
-    return physics
+    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def load_mj_model(robot: str, model: str, physics: Physics) -> mujoco.MjModel:

@@ -53,17 +53,19 @@ from _bench_util import CompileAhead  # noqa: E402
 REFERENCE = os.path.join(os.path.dirname(__file__), "results", "authors_reference.json")
 
 
-def load_authors(path: str = REFERENCE) -> tuple[dict[str, tuple[float, float, float]], str]:
+def load_authors(path: str = REFERENCE) -> tuple[dict[str, tuple[float, float, float]], dict[str, float], str]:
     """The authors' tasks' random-policy figures (experiments/authors_tasks.py): per task the
-    mean return, mean episode length and fraction of episodes with any reward; and the source."""
+    mean return, mean episode length and fraction of episodes with any reward; the standard
+    error of each mean return; and the source."""
     with open(path) as f:
         ref = json.load(f)
     figures = {t: (r["mean_return"], r["mean_length"], r["any_reward"]) for t, r in ref["tasks"].items()}
+    errors = {t: r["return_se"] for t, r in ref["tasks"].items()}
     episodes = min(r["episodes"] for r in ref["tasks"].values())
-    return figures, f"the authors' tasks on {ref['source']}, {episodes} episodes, measured {ref['date']}"
+    return figures, errors, f"the authors' tasks on {ref['source']}, {episodes} episodes, measured {ref['date']}"
 
 
-AUTHORS, AUTHORS_SOURCE = load_authors()
+AUTHORS, AUTHORS_SE, AUTHORS_SOURCE = load_authors()
 
 # The calibration goal: each figure within 15% of the authors', or within 0.03 where the
 # authors' figure is near zero (below 0.2 in magnitude).
@@ -89,6 +91,7 @@ class Result:
     seconds: float
     terminated: float  # fraction of first episodes that ended by termination (not the time limit)
     terminated_high: float  # fraction that terminated with the torso above the healthy range
+    return_se: float = float("nan")  # standard error of the mean return
     sweep: dict[float, tuple[float, float]] = dataclasses.field(default_factory=dict)  # thr -> (return, any)
 
     def misses(self) -> list[str]:
@@ -118,61 +121,86 @@ def torso_height(env, data):
     return env.torso_height(data) if hasattr(env, "torso_height") else data.qpos[2]
 
 
-def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], label: str, compiled=None) -> Result:
-    """Runs the rollout (compiled by `compile_rollout` unless given) and summarises it."""
-    compiled = compiled or compile_rollout(env, episodes, seed, sweep)
+def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], label: str, compiled=None,
+              siblings: dict | None = None) -> list[Result]:
+    """Runs the rollout (compiled by `compile_rollout` unless given) and summarises it: the
+    task's row, then one row per sibling task (same physics and termination, another goal)."""
+    siblings = siblings or {}
+    alternatives = alternative_configs(env, sweep, siblings)
+    compiled = compiled or compile_rollout(env, episodes, seed, alternatives)
     start = time.time()
     out = jax.device_get(compiled(jax.random.PRNGKey(seed)))
-    return summarize(task, env, episodes, sweep, label, out, time.time() - start)
+    seconds = time.time() - start
+    results = [summarize(task, env, sweep, label, out, seconds)]
+    for i, (name, sibling_label) in enumerate(siblings.items(), start=len(sweep)):
+        results.append(summarize(name, env, [], sibling_label, out, seconds, alt_index=i))
+    return results
 
 
-def compile_rollout(env, episodes: int, seed: int, sweep: list[float]):
-    """The compiled rollout: `episodes` envs of `env` in the training wrappers, uniform random
-    actions, until every env has ended its first episode."""
+def alternative_configs(env, sweep: list[float], siblings: dict) -> list:
+    """The configs whose success is also scored on the rollout: the task at each swept
+    threshold, then each sibling task (a label per registered name)."""
+    configs = [dataclasses.replace(env.config, threshold=t) for t in sweep]
+    if not siblings:
+        return configs
+    physics = {f.name: getattr(env.config, f.name) for f in dataclasses.fields(envs.PhysicsConfig)}
+    return configs + [envs.task_config(name, **physics) for name in siblings]
+
+
+def compile_rollout(env, episodes: int, seed: int, alternatives: list):
+    """The compiled rollout: `episodes` envs of `env` from its random starts, uniform random
+    actions, until every env has ended its first episode (by termination or the time limit).
+    An env that has ended is held where it ended. `alternatives` are configs of the same task
+    class whose success is scored on the same steps (other thresholds or goals)."""
     episode_length = env.config.episode_length
-    wrapped = envs.wrap_for_training(env, episode_length, num_envs=episodes)
     low, high = (jnp.asarray(b) for b in env.action_bounds)
-    alt_envs = [type(env)(dataclasses.replace(env.config, threshold=t)) for t in sweep]
+    alt_envs = [type(env)(c) for c in alternatives]
+    reset, step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def alt_hits(before, after):
+        return jnp.stack([jax.vmap(lambda b, a, e=e: e.success(e.goal_value(b, a)))(before, after) for e in alt_envs])
 
     def rollout(key):
         key_reset, key_steps = jax.random.split(key)
-        state = wrapped.reset(key_reset)
+        state = reset(jax.random.split(key_reset, episodes))
         zeros = jnp.zeros((episodes,), jnp.float32)
-        alt = jnp.zeros((len(sweep), episodes), jnp.float32)
-        carry0 = (state, jnp.zeros((episodes,), bool), zeros, zeros, zeros, zeros, zeros, alt, alt)
+        alt = jnp.zeros((len(alt_envs), episodes), jnp.float32)
+        carry0 = (0, state, jnp.zeros((episodes,), bool), zeros, zeros, zeros, zeros, zeros, alt, alt)
 
-        def body(carry, key):
-            state, finished, ret, length, success, term, final_z, alt_ret, alt_any = carry
-            action = jax.random.uniform(key, (episodes, env.action_size), minval=low, maxval=high)
-            state = wrapped.step(state, action)
-            m = state.metrics
-            first = (m["episode_done"] > 0) & ~finished
-            ret = jnp.where(first, m["episode_return"], ret)
-            length = jnp.where(first, m["episode_length"], length)
-            success = jnp.where(first, m["episode_success"], success)
-            term = jnp.where(first, state.info["terminated"], term)
-            # final_obs[0] is the torso height for the MJX tasks (the position for mountain car).
-            final_z = jnp.where(first, state.info["final_obs"][:, 0], final_z)
+        def body(carry):
+            t, state, finished, ret, length, success, term, final_z, alt_ret, alt_any = carry
+            action = jax.random.uniform(jax.random.fold_in(key_steps, t), (episodes, env.action_size),
+                                        minval=low, maxval=high)
+            new = step(state, action)
+            live = (~finished).astype(jnp.float32)
+            ret = ret + new.reward * live
+            length = length + live
+            success = jnp.maximum(success, new.info["success"] * live)
             if alt_envs:
-                # On a done step, metrics["goal_value"] still belongs to the finished episode.
-                in_first = (~finished).astype(jnp.float32)
-                hit = jnp.stack([e.success(m["goal_value"]).astype(jnp.float32) for e in alt_envs])
-                alt_ret = alt_ret + hit * in_first
-                alt_any = jnp.maximum(alt_any, hit * in_first)
-            carry = (state, finished | first, ret, length, success, term, final_z, alt_ret, alt_any)
-            return carry, None
+                hit = alt_hits(state.pipeline_state, new.pipeline_state).astype(jnp.float32)
+                alt_ret, alt_any = alt_ret + hit * live, jnp.maximum(alt_any, hit * live)
+            ended = ~finished & ((new.done > 0) | (t + 1 >= episode_length))
+            term = jnp.where(ended, new.done, term)
+            # obs[0] is the torso height for the MJX tasks (the position for mountain car).
+            final_z = jnp.where(ended, new.obs[:, 0], final_z)
+            state = jax.tree.map(lambda o, n: jnp.where(finished.reshape(finished.shape + (1,) * (n.ndim - 1)), o, n),
+                                 state, new)
+            return (t + 1, state, finished | ended, ret, length, success, term, final_z, alt_ret, alt_any)
 
-        keys = jax.random.split(key_steps, episode_length)
-        carry, _ = jax.lax.scan(body, carry0, keys)
-        return carry[1:]
+        def running(carry):
+            return (carry[0] < episode_length) & ~jnp.all(carry[2])
+
+        return jax.lax.while_loop(running, body, carry0)[2:]
 
     return jax.jit(rollout).lower(jax.random.PRNGKey(seed)).compile()
 
 
-def summarize(task: str, env, episodes: int, sweep: list[float], label: str, out, seconds: float) -> Result:
+def summarize(task: str, env, sweep: list[float], label: str, out, seconds: float, alt_index: int | None = None) -> Result:
     finished, ret, length, success, term, final_z, alt_ret, alt_any = out
     # The time limit ends every first episode within episode_length steps.
     assert finished.all(), f"{task}: {int((~finished).sum())} envs did not finish an episode"
+    if alt_index is not None:
+        ret, success = alt_ret[alt_index], alt_any[alt_index]
     if task == "mountain_car":
         any_reward = float(np.mean(success))  # the goal is the only positive reward
     else:
@@ -180,8 +208,8 @@ def summarize(task: str, env, episodes: int, sweep: list[float], label: str, out
         assert np.array_equal(ret > 0, success > 0)
     z_range = getattr(getattr(env, "config", None), "healthy_z_range", None)
     high = float(np.mean((term > 0) & (final_z > z_range[1]))) if z_range else 0.0
-    result = Result(label, task, episodes, float(ret.mean()), float(length.mean()), any_reward, seconds,
-                    float(term.mean()), high)
+    result = Result(label, task, len(ret), float(ret.mean()), float(length.mean()), any_reward, seconds,
+                    float(term.mean()), high, float(ret.std(ddof=1) / np.sqrt(len(ret))))
     for i, t in enumerate(sweep):
         result.sweep[t] = (float(alt_ret[i].mean()), float((alt_any[i] > 0).mean()))
     return result
@@ -244,15 +272,15 @@ def fmt(x: float) -> str:
 
 def table(results: list[Result]) -> str:
     lines = [
-        "| task | episodes | mean return (ours / authors') | mean episode length (ours / authors') "
+        "| task | episodes | mean return ± s.e. (ours / authors') | mean episode length (ours / authors') "
         "| episodes with any reward (ours / authors') | terminated (above the z range) | outside the goal |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in results:
         a = AUTHORS.get(r.task)
-        theirs = [fmt(a[0]), f"{a[1]:.1f}", fmt(a[2])] if a else ["–"] * 3
+        theirs = [f"{fmt(a[0])} ± {fmt(AUTHORS_SE[r.task])}", f"{a[1]:.1f}", fmt(a[2])] if a else ["–"] * 3
         lines.append(
-            f"| `{r.label}` | {r.episodes} | {fmt(r.mean_return)} / {theirs[0]} | {r.mean_length:.1f} / {theirs[1]} "
+            f"| `{r.label}` | {r.episodes} | {fmt(r.mean_return)} ± {fmt(r.return_se)} / {theirs[0]} | {r.mean_length:.1f} / {theirs[1]} "
             f"| {fmt(r.any_reward)} / {theirs[2]} | {fmt(r.terminated)} ({fmt(r.terminated_high)}) "
             f"| {r.flags()} |"
         )
@@ -316,26 +344,38 @@ def main(argv: list[str] | None = None) -> None:
 
     results, rest_lines, rested = [], [], set()
     rest_tasks = set(filter(None, args.rest.split(",")))
-    rows = []  # (task, label, env)
+    rows = []  # (task, label, env, siblings): siblings share the row's rollout (same physics, other goal)
+    bases = {}  # (setting, env class) -> the row whose rollout the ant's other tasks share
     for task, setting in itertools.product(tasks, settings):
         if task == "mountain_car" and setting != settings[0]:
             continue  # no physics settings
         physics = {} if task == "mountain_car" else SETTINGS[setting]
-        env = envs.make(task, **physics, **overrides.get(task, {}))
         label = task + ("" if task == "mountain_car" else f" ({setting})")
         label += "".join(f", {k}={v}" for k, v in overrides.get(task, {}).items())
-        rows.append((task, label, env))
-    ahead = CompileAhead([functools.partial(compile_rollout, env, args.episodes, args.seed, sweeps.get(task, []))
-                          for task, _, env in rows], workers=args.compile_workers)
-    for index, (task, label, env) in enumerate(rows):
+        shared = envs.spec(task).env_class is envs.AntGoal and task not in overrides and task not in sweeps
+        base = bases.get((setting, envs.spec(task).env_class)) if shared else None
+        if base is not None:  # the ant's tasks differ only in the goal: score it on the base's rollout
+            base[3][task] = label
+            continue
+        rows.append((task, label, envs.make(task, **physics, **overrides.get(task, {})), {}))
+        if shared:
+            bases[(setting, envs.spec(task).env_class)] = rows[-1]
+    ahead = CompileAhead([functools.partial(compile_rollout, env, args.episodes, args.seed,
+                                            alternative_configs(env, sweeps.get(task, []), siblings))
+                          for task, _, env, siblings in rows], workers=args.compile_workers)
+    done = []
+    for index, (task, label, env, siblings) in enumerate(rows):
         compiled, compile_s = ahead.get(index)
-        result = calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label, compiled)
-        result.seconds += compile_s
+        for result in calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label, compiled, siblings):
+            result.seconds += compile_s
+            done.append((task, env, result))
+            print(f"{result.label}: return {result.mean_return:.2f}, length {result.mean_length:.1f}, "
+                  f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
+                  f"(above the healthy range {result.terminated_high:.2f})  ({result.seconds:.0f} s with compile)",
+                  flush=True)
+    order = {name: i for i, name in enumerate(tasks)}
+    for task, env, result in sorted(done, key=lambda item: order[item[2].task]):
         results.append(result)
-        print(f"{label}: return {result.mean_return:.2f}, length {result.mean_length:.1f}, "
-              f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
-              f"(above the healthy range {result.terminated_high:.2f})  ({result.seconds:.0f} s with compile)",
-              flush=True)
         for t, (ret, any_reward) in result.sweep.items():
             print(f"  threshold {t:g}: return {ret:.2f}, any reward {any_reward:.2f}", flush=True)
         model = (type(env).__name__, getattr(env.config, "model", None), tuple(sorted(overrides.get(task, {}).items())))

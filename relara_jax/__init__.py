@@ -10,6 +10,20 @@ __version__ = "0.1.0"
 _WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 
+def _choose_gl_backend() -> None:
+    """MuJoCo reads MUJOCO_GL once, when it is first imported, to pick its offscreen
+    rendering backend: EGL where an NVIDIA GPU is present, OSMesa (software) elsewhere. Set
+    here, before anything imports MuJoCo, unless the user has set it."""
+    import os
+    import shutil
+    import sys
+
+    if os.environ.get("MUJOCO_GL") or "mujoco" in sys.modules:
+        return
+    gpu = os.path.exists("/dev/nvidia0") or shutil.which("nvidia-smi") is not None
+    os.environ["MUJOCO_GL"] = "egl" if gpu else "osmesa"
+
+
 def _import_mjx_quietly() -> None:
     import contextlib
     import io
@@ -27,4 +41,5 @@ def _import_mjx_quietly() -> None:
             print("\n".join(kept))
 
 
+_choose_gl_backend()
 _import_mjx_quietly()

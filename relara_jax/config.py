@@ -31,6 +31,9 @@ CHOICES = {
 }
 
 
+INT32_MAX = 2**31 - 1
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """One SAC-style agent: both agents share these fields (paper Table 5, run script)."""
@@ -357,6 +360,10 @@ class TrainConfig:
             low = 0 if key == "checkpoint_every" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"{key} must be an integer >= {low}, got {value!r}")
+        # The trainers count env steps and updates in int32.
+        if self.total_steps + self.chunk_steps > INT32_MAX:
+            raise ConfigError(f"total_steps must be at most {INT32_MAX - self.chunk_steps:,} (the step counters are "
+                              f"int32); got {self.total_steps:,}")
         if self.chunk_steps % self.num_envs:
             raise ConfigError(f"chunk_steps ({self.chunk_steps}) must be a multiple of num_envs ({self.num_envs})")
         if not 0.0 <= self.gamma <= 1.0:

@@ -37,7 +37,7 @@ TINY = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "polic
         (["reward_agent=maybe"], "unknown reward_agent; valid choices: off, on"),
         (["compute_dtype=float16"], "compute_dtype must be one of float32, bfloat16"),
         (["algo=td3", "compute_dtype=bfloat16"], "compute_dtype is a ReLara/SAC setting"),
-        (["env.overrides.thresh=2"], "valid keys: goal, threshold"),
+        (["env.overrides.thresh=2"], "valid keys: model, solver, integrator, solver_iterations, solver_ls_iterations, contacts, goal, threshold"),
         (["seed=[1,1]"], "repeated"),
         (["algo=dqn"], "valid choices: relara, sac, td3, ppo, rnd"),
         (["algo=td3", "beta=0.3"], "algo=td3 sweeps td3.exploration_noise"),
@@ -49,6 +49,10 @@ TINY = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "polic
          "must divide the rollout"),
         (["algo=rnd", "rnd.update_proportion=0"], "rnd.update_proportion must be in (0, 1]"),
         (["td3.noise=0.1"], "valid keys under td3: exploration_noise"),
+        (["total_steps=1e20"], "total_steps must be at most 2,147,"),
+        (["env.overrides.model=mujoco"], "model must be one of gymnasium, brax; got 'mujoco'"),
+        (["env.overrides.solver=slow"], "solver must be one of fast, exact"),
+        (["env=walker_keep", "env.overrides.contacts=all"], "contacts must be one of model, floor"),
     ],
 )
 def test_bad_settings_are_refused_with_one_clear_line(overrides, message):

@@ -1,7 +1,8 @@
 """Offscreen rendering on CPU: frames of an ant_far episode through MuJoCo's OSMesa backend.
 
 MUJOCO_GL is read when mujoco is first imported, and this test session has imported it
-already, so the frames are drawn in a subprocess with MUJOCO_GL=osmesa. The episode is the
+already, so the frames are drawn in a subprocess with MUJOCO_GL unset: importing the
+package must choose the backend itself (OSMesa without a GPU). The episode is the
 evaluation's own (`evaluate.evaluate_actors` with `record=True`: qpos from the MJX rollout)
 of a freshly initialised policy, cut to 6 steps, so only a short MJX rollout compiles."""
 
@@ -34,6 +35,8 @@ s = evaluate.setup(config)
 actors = jax.vmap(lambda k: s.policy.init(k)[0])(jax.random.split(jax.random.PRNGKey(0), 2))
 stats, frames = evaluate.evaluate_actors(s, actors, episodes=1, record=True)
 count = int(frames["live"][1].sum())
+import os
+assert os.environ["MUJOCO_GL"] == "osmesa", os.environ["MUJOCO_GL"]
 images = render.render_qpos(s.task.mj_model, frames["qpos"][1][:count], width=160, height=120)
 np.save(sys.argv[1], images)
 render.write_video(sys.argv[2], images, fps=1.0 / s.task.dt)
@@ -41,11 +44,12 @@ render.write_video(sys.argv[2], images, fps=1.0 / s.task.dt)
 
 
 @pytest.mark.skipif(platform.system() != "Linux", reason="the CPU rendering backend (OSMesa) is set up on Linux")
-def test_ant_far_frames_render_offscreen_with_osmesa(tmp_path):
+def test_ant_far_frames_render_offscreen_with_no_gl_variable_set(tmp_path):
     if ctypes.util.find_library("OSMesa") is None:
         pytest.fail("libOSMesa is missing: `make install` installs it with apt-get (apt-get install libosmesa6)")
-    env = {**os.environ, "MUJOCO_GL": "osmesa", "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("PYOPENGL_PLATFORM", None)
+    env.pop("MUJOCO_GL", None)
     npy, gif = tmp_path / "frames.npy", tmp_path / "ant_far.gif"
     cache = os.path.join(REPO, ".jax_cache")
     result = subprocess.run([sys.executable, "-c", SCRIPT, str(npy), str(gif), cache], env=env, cwd=REPO,
