@@ -329,6 +329,31 @@ class Checkpointer:
 
 
 # -- run directories -------------------------------------------------------------------------------
+# What a run written without a `task` record ran on: Brax's models, the humanoids' 45-number
+# observation and the walker's unclipped velocities. Resuming it keeps those task settings.
+_EARLIER_TASKS = {
+    "ant": {"model": "brax"},
+    "walker": {"model": "brax", "velocity_clip": 1e30},
+    "humanoid": {"model": "brax", "observation": "positions"},
+}
+
+
+def pin_task_definitions(raw: dict, has_record: bool | None = None) -> dict:
+    """A stored config, with the task settings its run used when its config.json predates the
+    `task` record (see `runner.write_config`); the record itself is dropped. `has_record` says
+    whether the run's config.json has the record (for a checkpoint's copy of the config, which
+    never carries it); None reads it from `raw`."""
+    raw = dict(raw)
+    record = raw.pop("task", None)
+    if (record is not None) if has_record is None else has_record:
+        return raw
+    env = raw.get("env")
+    pinned = _EARLIER_TASKS.get(str(env).split("_")[0]) if isinstance(env, str) else None
+    if pinned:
+        raw["env_overrides"] = {**pinned, **dict(raw.get("env_overrides") or {})}
+    return raw
+
+
 def load_run_config(run_dir: str) -> TrainConfig:
     """The config stored in a run directory; a ConfigError names what is missing or wrong."""
     if not os.path.exists(run_dir):
@@ -344,7 +369,7 @@ def load_run_config(run_dir: str) -> TrainConfig:
     except (OSError, ValueError) as error:
         raise ConfigError(f"{path} is unreadable: {_one_line(error)}") from None
     try:
-        return TrainConfig.from_dict(raw)
+        return TrainConfig.from_dict(pin_task_definitions(raw))
     except ConfigError as error:
         raise ConfigError(f"{path} does not hold a valid config: {error}") from None
     except (TypeError, ValueError) as error:
@@ -455,7 +480,9 @@ def plan_resume(run_dir: str, overrides: Mapping[str, Any] | None = None) -> Res
     finally:
         manager.close()
     try:
-        trained = TrainConfig.from_dict(meta["config"])
+        with open(os.path.join(run_dir, "config.json")) as f:
+            has_record = "task" in json.load(f)
+        trained = TrainConfig.from_dict(pin_task_definitions(meta["config"], has_record))
     except (ConfigError, KeyError, TypeError, ValueError) as error:
         raise ConfigError(f"checkpoint at env step {step} in {run_dir} has an invalid config: {error}") from None
     new = _located(apply_overrides(stored, overrides), run_dir)

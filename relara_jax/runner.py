@@ -62,8 +62,8 @@ def default_run_name(config: TrainConfig) -> str:
     return f"{config.env}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
-def prepare_run_dir(config: TrainConfig) -> str:
-    """Creates the run directory and checks it is writable, before anything compiles."""
+def plan_run_dir(config: TrainConfig) -> str:
+    """The new run's directory, refused if it already holds a run; nothing is created."""
     # str(): Hydra reads run_name=nan or run_name=2024 as numbers
     run_dir = os.path.join(str(config.out_dir), str(config.run_name) if config.run_name is not None else default_run_name(config))
     if os.path.exists(os.path.join(run_dir, "metrics.jsonl")) or os.path.isdir(os.path.join(run_dir, "checkpoints")):
@@ -71,6 +71,12 @@ def prepare_run_dir(config: TrainConfig) -> str:
             f"run directory {run_dir} already holds a run; pick another run_name or out_dir, "
             f"or continue it with: python -m relara_jax.train resume={run_dir}"
         )
+    return run_dir
+
+
+def create_run_dir(run_dir: str) -> str:
+    """Creates the run directory and checks it is writable (after every check that can
+    refuse the run, before anything compiles)."""
     try:
         os.makedirs(run_dir, exist_ok=True)
         probe = os.path.join(run_dir, ".write-test")
@@ -82,9 +88,67 @@ def prepare_run_dir(config: TrainConfig) -> str:
     return run_dir
 
 
+LOCK = ".lock"  # holds the process id of the run that writes the directory
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def acquire_lock(run_dir: str) -> None:
+    """Makes this process the one writer of `run_dir` (O_EXCL on `run_dir/.lock`): a second
+    process gets one line naming the first. A lock whose process has ended is taken over."""
+    path = os.path.join(run_dir, LOCK)
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                with open(path) as f:
+                    pid = int(f.read().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid == os.getpid():
+                return
+            if pid > 0 and _alive(pid):
+                raise ConfigError(f"run directory {run_dir} is in use by process {pid}; "
+                                  "wait for it to end or stop it, then try again") from None
+            try:  # the process that held it has ended
+                os.remove(path)
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        import atexit
+
+        atexit.register(release_lock, run_dir)
+        return
+    raise ConfigError(f"run directory {run_dir}: could not take its lock file {path}")
+
+
+def release_lock(run_dir: str) -> None:
+    path = os.path.join(run_dir, LOCK)
+    try:
+        with open(path) as f:
+            mine = f.read().strip() == str(os.getpid())
+        if mine:
+            os.remove(path)
+    except OSError:
+        pass
+
+
 def write_config(run_dir: str, config: TrainConfig) -> None:
+    """config.json: the config, and under `task` the task's whole config as it ran (its physics
+    settings included), which marks the run as one on the current task definitions."""
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config.to_dict(), f, indent=2, sort_keys=True)
+        json.dump({**config.to_dict(), "task": dataclasses.asdict(config.task_config())}, f, indent=2, sort_keys=True)
 
 
 def available_device_bytes(device) -> int | None:
@@ -232,14 +296,19 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
     several programs ahead in threads), with the `compile_seconds` it took."""
     from relara_jax.checkpoint import Checkpointer
 
+    new_dir = write and run_dir is None and start_chunk == 0
     if write and run_dir is None:
-        run_dir = prepare_run_dir(config) if start_chunk == 0 else os.path.join(str(config.out_dir), str(config.run_name))
+        run_dir = plan_run_dir(config) if start_chunk == 0 else os.path.join(str(config.out_dir), str(config.run_name))
     if not write:
         run_dir = None
     trainer = trainer or make_train(config)
     mesh = run_mesh(config.num_runs)
     devices = list(mesh.devices.flat) if mesh is not None else jax.devices()[:1]
     check_memory(trainer, devices)
+    if new_dir:  # only once every check has passed: a refused run leaves no directory behind
+        create_run_dir(run_dir)
+    if write:
+        acquire_lock(run_dir)
     if write and start_chunk == 0 and checkpointer is None:
         write_config(run_dir, config)
     if state is None:
@@ -321,6 +390,8 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
             recorder.close()
         if checkpointer is not None:
             checkpointer.close()
+        if write:
+            release_lock(run_dir)
     return RunResult(run_dir, state, rows, compile_seconds, train_seconds, stopped=stopped, chunks_done=done,
                      checkpoint_step=saved_at)
 
@@ -336,6 +407,7 @@ def resume(plan, *, trainer: Trainer | None = None, **kwargs) -> RunResult:
     if isinstance(plan, (str, os.PathLike)):
         plan = plan_resume(os.fspath(plan))
     config, run_dir = plan.config, plan.run_dir
+    acquire_lock(run_dir)  # before the metrics files are cut back
     trainer = trainer or make_train(config)
     mesh = run_mesh(config.num_runs)
     checkpointer = Checkpointer(run_dir, config.keep_checkpoints)

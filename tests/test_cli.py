@@ -92,6 +92,38 @@ def test_replay_buffers_that_cannot_fit_are_refused_before_compiling():
         check_memory(trainer, [type("FakeDevice", (), {"platform": "cpu", "memory_stats": lambda self: None})()])
 
 
+def test_a_refused_run_leaves_no_run_directory(tmp_path):
+    from relara_jax import runner
+
+    config = compose(["env=mountain_car", "seed=[0,1,2,3]", "num_envs=1024", "run_name=too_big", f"out_dir={tmp_path}",
+                      "policy_agent.buffer_size=10000000000", "reward_agent.buffer_size=10000000000"])
+    with pytest.raises(ConfigError, match=r"replay buffers need"):
+        runner.train(config)
+    assert not (tmp_path / "too_big").exists()
+
+
+def test_a_run_directory_has_one_writer(tmp_path):
+    from relara_jax import runner
+
+    run_dir = str(tmp_path)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        with open(os.path.join(run_dir, runner.LOCK), "w") as f:
+            f.write(str(holder.pid))
+        with pytest.raises(ConfigError) as info:
+            runner.acquire_lock(run_dir)
+        assert f"is in use by process {holder.pid}" in str(info.value) and "\n" not in str(info.value)
+    finally:
+        holder.kill()
+        holder.wait()
+    runner.acquire_lock(run_dir)  # the holder has ended: its lock is stale and taken over
+    with open(os.path.join(run_dir, runner.LOCK)) as f:
+        assert f.read() == str(os.getpid())
+    runner.acquire_lock(run_dir)  # this process holds it already
+    runner.release_lock(run_dir)
+    assert not os.path.exists(os.path.join(run_dir, runner.LOCK))
+
+
 def run_cli(args, tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": os.path.join(ROOT, ".jax_cache")}
     return subprocess.run([sys.executable, "-m", "relara_jax.train", *args, f"out_dir={tmp_path}"],

@@ -171,3 +171,35 @@ def test_ant_first_contact_is_where_mjx_and_mujoco_part():
     mjx_out, cpu, _ = rollouts("ant", 8)
     gap = ref.divergence(mjx_out, cpu)
     assert gap[:3].max() < 1e-5 and gap[4:].max() > 1e-3
+
+
+# -- runs written before the task record -------------------------------------------------------
+
+
+def test_a_run_without_the_task_record_resumes_on_the_tasks_it_ran(tmp_path):
+    """config.json without `task` (written before gymnasium's models were the default) pins
+    Brax's model and the observations those runs had; with the record nothing is pinned."""
+    import dataclasses
+    import json
+
+    from relara_jax.checkpoint import load_run_config
+    from relara_jax.cli import compose
+    from relara_jax.runner import write_config
+
+    for env, pinned in [("ant_far", {"model": "brax"}),
+                        ("walker_keep", {"model": "brax", "velocity_clip": 1e30}),
+                        ("humanoid_keep", {"model": "brax", "observation": "positions"}),
+                        ("mountain_car", {})]:
+        config = compose([f"env={env}"])
+        run_dir = tmp_path / env
+        run_dir.mkdir()
+        write_config(str(run_dir), config)
+        raw = json.loads((run_dir / "config.json").read_text())
+        assert raw["task"] == json.loads(json.dumps(dataclasses.asdict(config.task_config())))
+        assert load_run_config(str(run_dir)) == config  # the record is read back as nothing pinned
+        del raw["task"]
+        (run_dir / "config.json").write_text(json.dumps(raw))
+        old = load_run_config(str(run_dir))
+        assert dict(old.env_overrides) == pinned
+        if pinned:
+            assert old.task_config().model == "brax"
