@@ -316,7 +316,7 @@ def write_section(path: str, section: str, body: str) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=256, help="environments in the batch = episodes counted")
-    parser.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    parser.add_argument("--tasks", default="all", help="comma-separated task names, 'all', or 'none' (with --merge)")
     parser.add_argument("--out", default="docs/tasks.md", help="markdown file to update, or 'none'")
     parser.add_argument("--section", default="calibration", help="marker name of the section written in --out")
     parser.add_argument("--seed", type=int, default=0)
@@ -326,12 +326,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="also score the same rollout at these thresholds (MJX tasks)")
     parser.add_argument("--rest", default="", metavar="TASKS",
                         help="comma-separated tasks whose torso height under zero actions is also reported")
+    parser.add_argument("--json", default=None, help="also write every row to this JSON file as it is measured")
+    parser.add_argument("--merge", default="", metavar="FILES",
+                        help="comma-separated JSON files of earlier runs (--json) whose rows are added to the table")
     parser.add_argument("--compile-workers", type=int, default=1, help="threads that compile rollouts ahead")
     parser.add_argument("--settings", default="default,exact,brax",
                         help=f"comma-separated physics settings, each a row per task; choices: {', '.join(SETTINGS)}")
     args = parser.parse_args(argv)
 
-    tasks = envs.names() if args.tasks == "all" else args.tasks.split(",")
+    tasks = envs.names() if args.tasks == "all" else [] if args.tasks == "none" else args.tasks.split(",")
     settings = args.settings.split(",")
     unknown = sorted(set(settings) - set(SETTINGS)) + sorted(set(tasks) - set(envs.names()))
     if unknown:
@@ -373,11 +376,20 @@ def main(argv: list[str] | None = None) -> None:
                   f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
                   f"(above the healthy range {result.terminated_high:.2f})  ({result.seconds:.0f} s with compile)",
                   flush=True)
-    order = {name: i for i, name in enumerate(tasks)}
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump([dataclasses.asdict(r) for _, _, r in done], f, indent=1)
+    for path in filter(None, args.merge.split(",")):
+        with open(path) as f:
+            done += [(row["task"], None, Result(**row)) for row in json.load(f)]
+        tasks = tasks + [r.task for _, _, r in done if r.task not in tasks]
+    order = {name: i for i, name in enumerate(envs.names())}
     for task, env, result in sorted(done, key=lambda item: order[item[2].task]):
         results.append(result)
         for t, (ret, any_reward) in result.sweep.items():
             print(f"  threshold {t:g}: return {ret:.2f}, any reward {any_reward:.2f}", flush=True)
+        if env is None:  # a merged row
+            continue
         model = (type(env).__name__, getattr(env.config, "model", None), tuple(sorted(overrides.get(task, {}).items())))
         if task in rest_tasks and isinstance(env, envs.MjxTask) and model not in rested:
             rested.add(model)
