@@ -29,7 +29,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _bench_util as bu  # noqa: E402
-
 from relara_jax.envs import _physics  # noqa: E402
 from relara_jax.envs._physics import overrides_of  # noqa: E402
 
@@ -167,7 +166,7 @@ def main(argv=None):
                 from relara_jax.relara import run_keys
 
                 state = trainer.init(*run_keys(config))
-                timing, _ = bu.time_calls(lambda s, *_: compiled(s), state, warmup=1, repeats=3, carry=True)
+                timing, _ = bu.time_calls(lambda s, *_, fn=compiled: fn(s), state, warmup=1, repeats=3, carry=True)
                 row["iteration_ms"] = timing.median_s / config.iterations_per_chunk * 1e3
                 row["steps_per_s"] = config.chunk_steps / timing.median_s
                 row["num_envs"], row["grad_steps"] = config.num_envs, config.grad_steps

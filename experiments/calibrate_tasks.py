@@ -43,9 +43,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from relara_jax.envs._physics import CANDIDATES, overrides_of
 
 from relara_jax import envs
-from relara_jax.envs._physics import CANDIDATES, overrides_of
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _bench_util import CompileAhead  # noqa: E402

@@ -26,9 +26,9 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from relara_jax.envs import reference as ref
 
 from relara_jax import envs
-from relara_jax.envs import reference as ref
 
 ROBOT_TASK = {"ant": "ant_far", "walker2d": "walker_keep", "humanoid": "humanoid_stand", "humanoidstandup": "humanoid_keep"}
 REPORT = (1, 2, 3, 5, 10, 20, 30, 50, 100, 200)

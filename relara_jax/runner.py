@@ -71,6 +71,14 @@ def plan_run_dir(config: TrainConfig) -> str:
             f"run directory {run_dir} already holds a run; pick another run_name or out_dir, "
             f"or continue it with: python -m relara_jax.train resume={run_dir}"
         )
+    # The directory is made later, once every check has passed; whether it can be made is
+    # checked now, before anything is built: the nearest existing parent must be a writable directory.
+    parent = os.path.abspath(run_dir)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+        reason = "Not a directory" if not os.path.isdir(parent) else "Permission denied"
+        raise ConfigError(f"output directory {run_dir} is not writable: {reason} ({parent})")
     return run_dir
 
 
@@ -402,12 +410,22 @@ def resume(plan, *, trainer: Trainer | None = None, **kwargs) -> RunResult:
     Restores the full state (refusing a corrupt checkpoint before anything compiles), records
     the resume in `resume_log.jsonl` and the continued config in `config.json`, cuts the
     metrics files back to the checkpoint's rows, then trains the remaining chunks."""
-    from relara_jax.checkpoint import Checkpointer, abstract_state, plan_resume
+    from relara_jax.checkpoint import plan_resume
 
     if isinstance(plan, (str, os.PathLike)):
         plan = plan_resume(os.fspath(plan))
     config, run_dir = plan.config, plan.run_dir
     acquire_lock(run_dir)  # before the metrics files are cut back
+    try:
+        return _resume_locked(plan, config, run_dir, trainer, **kwargs)
+    except BaseException:
+        release_lock(run_dir)  # a refused resume leaves the directory as it was
+        raise
+
+
+def _resume_locked(plan, config, run_dir, trainer, **kwargs) -> RunResult:
+    from relara_jax.checkpoint import Checkpointer, abstract_state
+
     trainer = trainer or make_train(config)
     mesh = run_mesh(config.num_runs)
     checkpointer = Checkpointer(run_dir, config.keep_checkpoints)

@@ -14,10 +14,10 @@ import itertools
 import mujoco
 import numpy as np
 import pytest
-
-from relara_jax import envs
 from relara_jax.envs import _physics
 from relara_jax.envs import reference as ref
+
+from relara_jax import envs
 
 ROBOT_TASK = {"ant": "ant_far", "walker2d": "walker_keep", "humanoid": "humanoid_stand", "humanoidstandup": "humanoid_keep"}
 TASK_ROBOT = {"ant_stand": "ant", "ant_speed": "ant", "ant_far": "ant", "ant_very_far": "ant",
