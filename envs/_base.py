@@ -76,9 +76,8 @@ class MjxTask(Env):
         self.physics = physics_for(robot, config.model, config.solver, **physics_fields(config))
         self.mj_model = load_mj_model(robot, config.model, self.physics)
         self.sys = mjx.put_model(self.mj_model)
-        n_frames, reset_noise_scale = config.n_frames, config.reset_noise_scale
-        self._n_frames = n_frames
-        self._reset_noise_scale = reset_noise_scale
+        self._n_frames = config.n_frames
+        self._reset_noise_scale = config.reset_noise_scale
         self._template = mjx.make_data(self.sys)
         ctrl_range = np.asarray(self.mj_model.actuator_ctrlrange, dtype=np.float32)
         self._action_low, self._action_high = ctrl_range[:, 0], ctrl_range[:, 1]

@@ -126,8 +126,8 @@ def calibrate(task: str, env, episodes: int, seed: int, sweep: list[float], labe
     """Runs the rollout (compiled by `compile_rollout` unless given) and summarises it: the
     task's row, then one row per sibling task (same physics and termination, another goal)."""
     siblings = siblings or {}
-    alternatives = alternative_configs(env, sweep, siblings)
-    compiled = compiled or compile_rollout(env, episodes, seed, alternatives)
+    if compiled is None:
+        compiled = compile_rollout(env, episodes, seed, alternative_configs(env, sweep, siblings))
     start = time.time()
     out = jax.device_get(compiled(jax.random.PRNGKey(seed)))
     seconds = time.time() - start
