@@ -1,4 +1,4 @@
-"""Shared helpers for the benchmark scripts in experiments/.
+"""Shared helpers for the benchmark scripts of the `experiments` package.
 
 - `time_calls`: warm up (twice by default), then the median of k timed calls, each ended by
   `jax.block_until_ready`, so asynchronous dispatch never hides device time.
@@ -42,7 +42,8 @@ QUICK_SIZES = ["num_envs=4", "grad_steps=2", "chunk_steps=40", "policy_agent.bat
 
 
 def display_command(script: str, argv: Sequence[str], repo: str) -> str:
-    """`python <script> <argv>` as run, with paths outside `repo` reduced to `<dir>/<last part>`."""
+    """`python -m <module> <argv>` for the script at `script` (a path in the repository, such as
+    `experiments/studies.py`), with paths outside `repo` reduced to `<dir>/<last part>`."""
     import shlex
 
     def shown(path: str) -> str:
@@ -57,7 +58,8 @@ def display_command(script: str, argv: Sequence[str], repo: str) -> str:
             k, v = a.split("=", 1)
             a = f"{k}={shown(v)}"
         parts.append(a)
-    return f"python {script}" + ("" if not parts else " " + " ".join(shlex.quote(p) for p in parts))
+    module = os.path.splitext(os.path.normpath(script))[0].replace(os.sep, ".")
+    return f"python -m {module}" + ("" if not parts else " " + " ".join(shlex.quote(p) for p in parts))
 
 
 # -- timing ---------------------------------------------------------------------------------

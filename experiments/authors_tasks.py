@@ -10,7 +10,7 @@ It imports neither jax nor this package, so it runs in an environment that has o
 gymnasium 0.29 and its MuJoCo:
 
     python -m venv /tmp/gym29 && /tmp/gym29/bin/pip install "gymnasium[mujoco]==0.29.1" "mujoco==2.3.7" "numpy<2"
-    /tmp/gym29/bin/python experiments/authors_tasks.py --episodes 1000
+    /tmp/gym29/bin/python -m experiments.authors_tasks --episodes 1000
 """
 
 from __future__ import annotations

@@ -26,11 +26,10 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from relara_jax.envs import _physics
+from relara_jax.envs._physics import overrides_of
 
-import _bench_util as bu  # noqa: E402
-from relara_jax.envs import _physics  # noqa: E402
-from relara_jax.envs._physics import overrides_of  # noqa: E402
+from experiments import _bench_util as bu
 
 # One task per robot; the ant's four tasks share its physics.
 TASKS = {"ant": "ant_far", "walker2d": "walker_keep", "humanoidstandup": "humanoid_keep", "humanoid": "humanoid_stand"}

@@ -1,8 +1,8 @@
 """A sweep of many runs on every visible device: its wall clock, aggregate env steps/s and
 per-run results, for the multi-GPU scaling table.
 
-    python experiments/bench_sweep.py                    # 64 runs of ant_far (16 seeds x 4 betas)
-    CUDA_VISIBLE_DEVICES=0,1 python experiments/bench_sweep.py --reference experiments/results/sweep/1gpu.json
+    python -m experiments.bench_sweep                    # 64 runs of ant_far (16 seeds x 4 betas)
+    CUDA_VISIBLE_DEVICES=0,1 python -m experiments.bench_sweep --reference experiments/results/sweep/1gpu.json
 
 The sweep is what `python -m relara_jax.train env=ant_far seed=[0,...,15] beta=[0.1,0.2,0.3,0.4]`
 trains (the same `runner.train`, its run axis sharded over the visible devices by a `Mesh`),
@@ -26,9 +26,7 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import _bench_util as bu  # noqa: E402
+from experiments import _bench_util as bu
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -3,7 +3,7 @@ vmapped runs, `preset=paper`, and the grid that chose the default preset (each g
 the `--grid-runs` vmapped run counts, so a candidate preset's one-run speed and its scaling come
 from the same run).
 
-    python experiments/bench_train.py --json <dir>/bench_train.json
+    python -m experiments.bench_train --json <dir>/bench_train.json
 
 Physics is timed first; then every program compiles in `--compile-workers` threads, and the
 timing starts when all are compiled (`--overlap` times while later ones compile: faster, noisier).
@@ -16,7 +16,7 @@ of docs/performance.md that `--section` names (default `train`).
 other XLA options, per compile (`Lowered.compile(compiler_options=)`), beside the same programs
 with XLA's defaults in the same process: for example
 
-    python experiments/bench_train.py --runs 1,32 --paper-runs '' --grid '' --precisions '' \
+    python -m experiments.bench_train --runs 1,32 --paper-runs '' --grid '' --precisions '' \
         --xla-options 'xla_gpu_enable_triton_gemm=false' --section train-xla
 """
 
@@ -29,9 +29,7 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import _bench_util as bu  # noqa: E402
+from experiments import _bench_util as bu
 
 DEFAULT_GRID = "512:8:512,1024:8:1024,1024:16:1024,2048:16:1024,2048:32:1024,4096:32:2048"
 

@@ -10,10 +10,10 @@ authors' tasks on gymnasium 0.29 (experiments/authors_tasks.py writes them to
 experiments/results/authors_reference.json), and names the figures outside the calibration
 goal: within 15% of the authors' figure, or within 0.03 where that figure is below 0.2.
 
-    python experiments/calibrate_tasks.py                          # all tasks, writes docs/tasks.md
-    python experiments/calibrate_tasks.py --tasks ant_far --settings default,rk4-2-4 --out none
-    python experiments/calibrate_tasks.py --tasks ant_stand --sweep ant_stand:0.7,0.8,0.9
-    python experiments/calibrate_tasks.py --tasks ant_stand --rest ant_stand  # zero-action torso heights
+    python -m experiments.calibrate_tasks                          # all tasks, writes docs/tasks.md
+    python -m experiments.calibrate_tasks --tasks ant_far --settings default,rk4-2-4 --out none
+    python -m experiments.calibrate_tasks --tasks ant_stand --sweep ant_stand:0.7,0.8,0.9
+    python -m experiments.calibrate_tasks --tasks ant_stand --rest ant_stand  # zero-action torso heights
 
 `--sweep` re-scores the same rollout at other thresholds: the threshold of a height, speed or
 distance task enters neither the dynamics nor the termination, and the random actions do not
@@ -45,10 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from relara_jax.envs._physics import CANDIDATES, overrides_of
 
+from experiments._bench_util import CompileAhead
 from relara_jax import envs
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _bench_util import CompileAhead  # noqa: E402
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "results", "authors_reference.json")
 
@@ -405,7 +403,7 @@ def main(argv: list[str] | None = None) -> None:
         print(extra)
 
     if args.out != "none":
-        command = "python experiments/calibrate_tasks.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+        command = "python -m experiments.calibrate_tasks " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
         device = jax.devices()[0]
         body = [
             f"Produced by `{command.strip()}` on {datetime.date.today().isoformat()}, "

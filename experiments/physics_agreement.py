@@ -13,7 +13,7 @@ random actions:
 - **PGS and Newton:** the humanoids' files ask for PGS, which MJX lacks; CPU MuJoCo with the
   file's PGS against CPU MuJoCo with Newton.
 
-    python experiments/physics_agreement.py --steps 100 --out docs/tasks.md
+    python -m experiments.physics_agreement --steps 100 --out docs/tasks.md
 """
 
 from __future__ import annotations
@@ -109,11 +109,11 @@ def main(argv: list[str] | None = None) -> None:
         r = rows[-1]
         print(f"{robot}: first step {r['first_step_relative']}; MJX > 1e-4 after {first_over(r['mjx'], 1e-4)} steps, "
               f"chaos after {first_over(r['chaos'], 1e-4)}; one step median {np.median(r['one_step']):.1e}", flush=True)
-    command = "python experiments/physics_agreement.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m experiments.physics_agreement " + " ".join(argv if argv is not None else sys.argv[1:])
     body = section(rows, command.strip())
     print(body)
     if args.out != "none":
-        from calibrate_tasks import write_section
+        from experiments.calibrate_tasks import write_section
 
         write_section(args.out, "agreement", body)
         print(f"wrote the 'agreement' section of {args.out}")

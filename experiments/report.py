@@ -1,6 +1,6 @@
 """Turns the study CSVs (experiments/studies.py) into the sections of docs/results.md.
 
-    python experiments/report.py [--results experiments/results] [--doc docs/results.md]
+    python -m experiments.report [--results experiments/results] [--doc docs/results.md]
 
 Statistics, as the paper's tables: per run, the mean over its chunks of `episode_return_mean`
 (the average episodic return over the whole of training, an area under the learning curve);
@@ -22,10 +22,8 @@ import os
 import sys
 from collections import defaultdict
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import _bench_util as bu  # noqa: E402
-import studies  # noqa: E402
+from experiments import _bench_util as bu
+from experiments import studies
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_RUN = "not yet run"
@@ -88,16 +86,16 @@ PAPER_T4 = {
 }
 
 COMMANDS = {
-    "table1": "python experiments/studies.py table1 --seeds 5 --total-steps 1e6",
-    "table2": "python experiments/studies.py table2 --seeds 5 --total-steps 1e6",
-    "table3": "python experiments/studies.py table3 --seeds 5 --total-steps 1e6",
-    "table4": "python experiments/studies.py table4 --seeds 5 --total-steps 1e6",
-    "quirks": "python experiments/studies.py quirks --seeds 5 --total-steps 1e6",
-    "presets": "python experiments/studies.py presets --tasks mountain_car ant_far --seeds 5 --total-steps 102400",
-    "figure4": "python experiments/studies.py figure4 --seeds 5 --total-steps 1e6",
-    "alpha": "python experiments/studies.py alpha --seeds 5 --total-steps 1e6",
-    "batch": "python experiments/studies.py batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
-    "sweep_preset": ("python experiments/studies.py sweep_preset --tasks ant_far ant_stand "
+    "table1": "python -m experiments.studies table1 --seeds 5 --total-steps 1e6",
+    "table2": "python -m experiments.studies table2 --seeds 5 --total-steps 1e6",
+    "table3": "python -m experiments.studies table3 --seeds 5 --total-steps 1e6",
+    "table4": "python -m experiments.studies table4 --seeds 5 --total-steps 1e6",
+    "quirks": "python -m experiments.studies quirks --seeds 5 --total-steps 1e6",
+    "presets": "python -m experiments.studies presets --tasks mountain_car ant_far --seeds 5 --total-steps 102400",
+    "figure4": "python -m experiments.studies figure4 --seeds 5 --total-steps 1e6",
+    "alpha": "python -m experiments.studies alpha --seeds 5 --total-steps 1e6",
+    "batch": "python -m experiments.studies batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
+    "sweep_preset": ("python -m experiments.studies sweep_preset --tasks ant_far ant_stand "
                      f"--seeds {studies.STUDY_SEEDS['sweep_preset']} --total-steps 1e6"),
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
@@ -139,7 +137,7 @@ def resolve_aliases(data) -> dict[tuple[str, str, str], tuple[str, str]]:
     """Fills each aliased (study, variant) of `studies.ALIASES` that has no CSV of its own with
     the rows of the variant it reuses (`studies.py` trains it only once: same config). Returns
     {(study, task, variant): (other study, other variant)} of the cells filled."""
-    import studies
+    from experiments import studies
 
     filled = {}
     for (study, variant), (other, other_variant) in studies.ALIASES.items():

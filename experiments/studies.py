@@ -48,11 +48,8 @@ import sys
 import time
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import _bench_util as bu  # noqa: E402
-
-from relara_jax.conf import presets  # noqa: E402
+from experiments import _bench_util as bu
+from relara_jax.conf import presets
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

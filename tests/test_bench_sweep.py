@@ -4,11 +4,10 @@ JSON and the `sweep` section of a performance document."""
 import json
 import math
 
-from _experiments import load
+from experiments import bench_sweep as bs
 
 
 def test_compare_finds_matches_differences_and_missing_rows():
-    bs = load("bench_sweep")
     ref = [{"run": r, "chunk": c, "episode_return_mean": 10.0 * r + c} for r in range(2) for c in range(3)]
     assert bs.compare(ref, ref, 1e-3) == {"compared": 6, "missing": 0, "max_rel_diff": 0.0, "match": True}
     off = [dict(row) for row in ref]
@@ -23,7 +22,6 @@ def test_compare_finds_matches_differences_and_missing_rows():
 
 
 def test_tiny_sweep_writes_its_json_and_section(tmp_path):
-    bs = load("bench_sweep")
     doc = tmp_path / "performance.md"
     doc.write_text("# Performance\n\nKept text.\n")
     tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "policy_agent.batch_size=16",

@@ -4,12 +4,13 @@ XLA-option rows and the section it writes, without touching the rest of the page
 import json
 
 import pytest
-from _experiments import load
+
+from experiments import _bench_util as bu
+from experiments import bench_train as bt
 
 
 @pytest.mark.slow
 def test_quick_bench_writes_dtype_rows_next_to_their_float32_baselines(tmp_path):
-    bt = load("bench_train")
     doc = tmp_path / "performance.md"
     doc.write_text("# Performance\n\nhand-written text\n\n<!-- BEGIN physics -->\nkept\n<!-- END physics -->\n")
     out = tmp_path / "bench.json"
@@ -31,7 +32,6 @@ def test_quick_bench_writes_dtype_rows_next_to_their_float32_baselines(tmp_path)
 
 @pytest.mark.slow
 def test_quick_bench_times_each_grid_point_at_every_grid_run_count(tmp_path):
-    bt = load("bench_train")
     doc, out = tmp_path / "performance.md", tmp_path / "bench.json"
     assert bt.main(["--quick", "--env", "mountain_car", "--runs", "1", "--paper-runs", "", "--precisions", "",
                     "--grid", "8:3:32", "--grid-runs", "1,2", "--section", "train-grid", "--repeats", "1",
@@ -51,7 +51,6 @@ def test_quick_bench_times_each_grid_point_at_every_grid_run_count(tmp_path):
 
 
 def test_compiler_options_parse_to_typed_values_and_misspelt_names_fail_before_compiling():
-    bu = load("_bench_util")
     assert bu.parse_compiler_options("xla_gpu_enable_triton_gemm=false  xla_gpu_autotune_level=2 "
                                      "xla_gpu_enable_command_buffer=FUSION,CUBLAS") == {
         "xla_gpu_enable_triton_gemm": False, "xla_gpu_autotune_level": 2,
@@ -63,7 +62,6 @@ def test_compiler_options_parse_to_typed_values_and_misspelt_names_fail_before_c
     with pytest.raises(ValueError, match="No such compile option"):
         bu.check_compiler_options({"xla_gpu_enable_trition_gemm": False})
     # the script says it in one line, before any trainer compiles (the physics is timed first)
-    bt = load("bench_train")
     for bad in ("xla_gpu_enable_trition_gemm=false", "xla_gpu_enable_triton_gemm"):
         with pytest.raises(SystemExit, match="^error: --xla-options: "):
             bt.main(["--quick", "--xla-options", bad, "--doc", "/nonexistent/performance.md"])
@@ -73,7 +71,6 @@ def test_compiler_options_parse_to_typed_values_and_misspelt_names_fail_before_c
 def test_quick_bench_compiles_xla_option_rows_with_their_options(tmp_path):
     """The option set reaches the compile of its rows only: `xla_dump_to` writes the HLO of exactly
     the programs compiled with it (one run and two runs), and none of the baselines'."""
-    bt = load("bench_train")
     doc, out, dump = tmp_path / "performance.md", tmp_path / "bench.json", tmp_path / "dump"
     assert bt.main(["--quick", "--env", "mountain_car", "--runs", "1,2", "--paper-runs", "", "--grid", "",
                     "--precisions", "", "--xla-options", f"xla_dump_to={dump}", "--section", "train-xla",

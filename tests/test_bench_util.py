@@ -1,20 +1,13 @@
 """CPU tests of experiments/_bench_util.py: the section writer, the timer and the trace counter."""
 
-import importlib.util
 import itertools
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "_bench_util.py")
-_spec = importlib.util.spec_from_file_location("_bench_util", _PATH)
-bu = importlib.util.module_from_spec(_spec)
-sys.modules.setdefault("_bench_util", bu)
-_spec.loader.exec_module(bu)
-
+from experiments import _bench_util as bu
+from experiments import bench_physics
 
 # -- write_section ------------------------------------------------------------------------------
 
@@ -165,25 +158,15 @@ def test_formatting_helpers():
 # -- the physics benchmark (no physics is run) ------------------------------------------------------
 
 
-def _bench_physics():
-    path = os.path.join(os.path.dirname(_PATH), "bench_physics.py")
-    spec = importlib.util.spec_from_file_location("bench_physics", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
-
-
 def test_bench_physics_refuses_unknown_robots_and_candidates(capsys):
-    bench = _bench_physics()
     for argv in (["--robots", "ant,cheetah"], ["--candidates", "rk4-9-9"]):
         with pytest.raises(SystemExit):
-            bench.parse_args(argv)
+            bench_physics.parse_args(argv)
         err = capsys.readouterr().err
         assert "unknown robot(s) or candidate(s)" in err and "walker2d" in err and "rk4-2-4" in err
 
 
 def test_bench_physics_table_compares_each_row_with_stock_brax_at_its_batch():
-    bench = _bench_physics()
     rows = [
         {"robot": "ant", "setting": "stock Brax", "env": "ant", "batch": 2048, "ms_per_step": 2.0, "steps_per_s": 1.024e6, "compile_s": 9},
         {"robot": "ant", "setting": "fast", "env": "ant_far", "batch": 2048, "ms_per_step": 5.0, "steps_per_s": 4.1e5, "compile_s": 20},
@@ -191,7 +174,7 @@ def test_bench_physics_table_compares_each_row_with_stock_brax_at_its_batch():
         {"trainer": "ant_far", "model": "gymnasium", "iteration_ms": 24.0, "steps_per_s": 8.5e4},
         {"trainer": "ant_far", "model": "brax", "iteration_ms": 20.0, "steps_per_s": 1.0e5},
     ]
-    text = bench.render({"card": "H100", "date": "2026-12-22", "versions": {"jax": "0.11"}, "rows": rows}, "python x")
+    text = bench_physics.render({"card": "H100", "date": "2026-12-22", "versions": {"jax": "0.11"}, "rows": rows}, "python x")
     assert "| ant_far | fast | 2,048 | 5 | 410k | 2.50 | 20 |" in text
     assert "| ant_far | exact | 2,048 | skipped: time budget | – | – | – |" in text
     assert "| ant_far | gymnasium | 24.00 | 85k | 1.20 |" in text

@@ -5,11 +5,11 @@ import dataclasses
 import json
 
 import pytest
-from _experiments import load as _load
+
+from experiments import report, studies
 
 
 def test_table1_smoke_then_report(tmp_path):
-    studies, report = _load("studies"), _load("report")
     out = tmp_path / "results"
     tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=200", "policy_agent.batch_size=16",
             "reward_agent.batch_size=16", "policy_agent.burn_in=50", "reward_agent.burn_in=20",
@@ -28,7 +28,7 @@ def test_table1_smoke_then_report(tmp_path):
         assert 0 < float(rows[-1]["policy_agent/alpha"]) <= 1  # α is kept: it explains SAC-family results
         assert (rows[-1]["reward_agent/alpha"] != "") == (variant == "relara")
         meta = json.loads((out / "table1" / f"mountain_car__{variant}.json").read_text())
-        assert meta["command"].startswith("python experiments/studies.py table1 --tasks mountain_car")
+        assert meta["command"].startswith("python -m experiments.studies table1 --tasks mountain_car")
         assert meta["command"].endswith("--out '<dir>/results'") and str(tmp_path) not in meta["command"]
     # A second call skips the existing variants (a study continues where it stopped).
     mtime = (out / "table1" / "mountain_car__sac.csv").stat().st_mtime_ns
@@ -83,7 +83,6 @@ def test_table1_smoke_then_report(tmp_path):
 
 
 def test_alias_is_refused_when_the_configs_differ(tmp_path):
-    studies = _load("studies")
     from relara_jax.cli import compose
 
     args = studies.parse_args(["table2", "--tasks", "mountain_car", "--out", str(tmp_path)])
@@ -96,7 +95,6 @@ def test_alias_is_refused_when_the_configs_differ(tmp_path):
 
 
 def test_every_alias_composes_to_the_config_it_reuses_and_the_batch_study_has_its_stated_sizes():
-    studies = _load("studies")
     from relara_jax.cli import compose
 
     args = studies.parse_args(["table1", "--tasks", "ant_far"])
@@ -134,7 +132,6 @@ def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
     from relara_jax.cli import compose
     from relara_jax.relara import select_run
 
-    studies = _load("studies")
     config = compose(["env=mountain_car", "seed=[0,1]", "num_envs=4", "chunk_steps=4", "policy_agent.buffer_size=64",
                       "reward_agent.buffer_size=64", "policy_agent.batch_size=8", "reward_agent.batch_size=8",
                       "reward_agent.width=16", "reward_agent.blocks=1", "policy_agent.hidden=[16,16]"])
@@ -158,7 +155,6 @@ def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
 def test_variants_of_several_studies_train_as_one_program(tmp_path):
     """Table 3's halves, Table 4's βs and the batch-mean quirk differ only in per-run settings:
     one program of seeds x 8 variants; each CSV gets its own runs, numbered as if alone."""
-    studies = _load("studies")
     out = tmp_path / "results"
     tiny = ["num_envs=4", "grad_steps=1", "chunk_steps=200", "policy_agent.batch_size=16",
             "reward_agent.batch_size=16", "policy_agent.burn_in=50", "reward_agent.burn_in=20",
@@ -191,7 +187,6 @@ def test_variants_of_several_studies_train_as_one_program(tmp_path):
         assert meta["num_runs"] == 2 * count and meta["program"]["num_runs"] == 16
         assert len(meta["program"]["items"]) == 4 and meta["config"]["variants"] == []
     # the report's wall-clock table gives the shared program's runs, and Table 4 its five βs
-    report = _load("report")
     doc = tmp_path / "results.md"
     doc.write_text("# Results\n")
     assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
@@ -205,7 +200,6 @@ def test_variants_of_several_studies_train_as_one_program(tmp_path):
 
 def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     """Synthetic presets CSVs (no training): the equal-wall-clock table of the presets section."""
-    report = _load("report")
     out = tmp_path / "results"
     nan = float("nan")
 
@@ -274,7 +268,6 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
 def test_a_program_whose_estimated_training_does_not_fit_the_time_limit_is_not_started(tmp_path, capsys):
     """--time-limit-min: the estimate scales the slowest earlier run of the same task and sizes
     (a merged program's sidecar counts the program's runs) by runs x env steps."""
-    studies = _load("studies")
     from relara_jax.cli import compose
 
     out = tmp_path / "results"
@@ -312,7 +305,6 @@ def test_a_program_whose_estimated_training_does_not_fit_the_time_limit_is_not_s
 def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_at_equal_steps_and_time(tmp_path):
     """The sweep_preset study: 32 seeds by default, preset=sweep trained STEP_FACTORS x the env
     steps; its report section from synthetic CSVs (no training), every cell computed by hand."""
-    studies, report = _load("studies"), _load("report")
     from relara_jax.cli import compose
 
     args = studies.parse_args(["sweep_preset", "--tasks", "ant_far"])
@@ -392,7 +384,6 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
 def test_aggregate_rate_reads_the_program_column_or_falls_back_to_rate_times_runs():
     """The aggregate cell of both comparison tables: the program's median aggregate where the CSV has
     it (a merged program's, larger than this variant's runs alone), else per-run rate x runs."""
-    report = _load("report")
     with_column = [{"run": r, "steps_per_s": 100.0 + r, "aggregate_steps_per_s": a}
                    for r, a in ((0, 900.0), (1, 1000.0), (2, 1100.0))]
     assert report.aggregate_rate(with_column) == 1000.0
@@ -407,7 +398,6 @@ def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelle
     """The presets plots' log axes: an axis about a decade wide (the wall clock of a 70 s run) gets
     labelled 1-2-5 ticks and no minor labels, which matplotlib's default draws on top of each
     other; an axis wider than 2.5 decades gets labels at the decades only."""
-    report = _load("report")
     assert [report.bu.fmt_rate(x) for x in (0.5, 20, 1000, 2e5, 1.5e6)] == ["0.5", "20", "1k", "200k", "1.5M"]
     plt = report._pyplot()
     fig, (narrow, wide) = plt.subplots(1, 2)
