@@ -104,9 +104,6 @@ def section(results_dir: str) -> str:
               bu.markdown_table(["devices", "card", "date", "runs", "env steps per run", "compile s", "train s",
                                  "wall s", "aggregate env steps/s", "scaling efficiency", "per-run results vs 1 device"],
                                 rows or [["–"] * 11]), ""]
-    if all(e["devices"] == 1 for e in entries):
-        lines += ["**2, 4 and 8 GPUs: not measured** (no machine with several GPUs was available so far); the 1-device "
-                  "row is the baseline they will be divided by.", ""]
     return "\n".join(lines)
 
 

@@ -290,10 +290,10 @@ def main(argv=None):
         "",
         split,
         "",
-        f"Vmapped runs of the default preset, aggregate env steps/s relative to one run: {scale or 'not measured'}.",
-        "",
-        f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale or 'not measured'}.",
-        "",
+        *([f"Vmapped runs of the default preset, aggregate env steps/s relative to one run: {scale}.", ""]
+          if scale else []),
+        *([f"Vmapped seeds of `preset=paper`, aggregate env steps/s relative to one run: {paper_scale}.", ""]
+          if paper_scale else []),
         *([" ".join(dtype_lines), ""] if dtype_lines else []),
         *([" ".join(option_lines), ""] if option_lines else []),
         *(["Grid points, vmapped runs against one run of the same point: " + " ".join(grid_lines), ""]
