@@ -20,7 +20,7 @@ from .ant import AntConfig, AntGoal
 from .humanoid import HumanoidConfig, HumanoidHeight
 from .mountain_car import MountainCar, MountainCarConfig
 from .walker import WalkerConfig, WalkerKeep
-from .wrappers import AutoReset, EpisodeMetrics, TimeLimit, VmapWrapper, wrap_for_training
+from .wrappers import AutoReset, EpisodeMetrics, TimeLimit, VmapWrapper, stagger_starts, wrap_for_training
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,5 +78,5 @@ def make(name: str, **overrides):
 __all__ = [
     "AntConfig", "AntGoal", "AutoReset", "EpisodeMetrics", "HumanoidConfig", "HumanoidHeight",
     "MODELS", "MjxTask", "MountainCar", "MountainCarConfig", "PhysicsConfig", "SOLVERS", "TaskSpec", "TimeLimit", "VmapWrapper",
-    "WalkerConfig", "WalkerKeep", "f32", "make", "names", "spec", "task_config", "wrap_for_training",
+    "WalkerConfig", "WalkerKeep", "f32", "make", "names", "spec", "stagger_starts", "task_config", "wrap_for_training",
 ]

@@ -127,6 +127,16 @@ class VmapWrapper(Wrapper):
         return jax.vmap(self.env.step)(state, action)
 
 
+def stagger_starts(state: State, key: jax.Array, episode_length: int) -> State:
+    """Cuts each env's running episode at a uniformly drawn point of its time limit: a vmapped
+    `TimeLimit` state whose step counters start at random in [0, episode_length), so the
+    first episodes last 1 to episode_length steps, evenly spread (or end sooner, by
+    termination). Later episodes start from 0 and run whole."""
+    steps = state.info["steps"]
+    offset = jax.random.randint(key, steps.shape, 0, int(episode_length), jnp.int32)
+    return state.replace(info={**state.info, "steps": offset})
+
+
 def wrap_for_training(env: Env, episode_length: int, num_envs: int | None = None) -> Env:
     """Time limit, episode metrics and auto-reset, then vmap over `num_envs` when given."""
     env = AutoReset(EpisodeMetrics(TimeLimit(env, episode_length)))

@@ -57,5 +57,19 @@ def sample(state: BufferState, key: jax.Array, shape: tuple[int, ...]) -> Any:
     return jax.tree.map(lambda buf: buf[index], state.data)
 
 
+def sample_sequences(state: BufferState, key: jax.Array, shape: tuple[int, ...], length: int, stride: int) -> Any:
+    """Runs of `length` consecutive steps of one env, drawn uniformly with replacement, shaped
+    `shape + (length,) + row`. A buffer filled `stride` (= num_envs) rows per insert holds env
+    e's step t + k at `stride · k` rows after its step t, so step k of a run is that row. Only
+    starts whose whole run is stored are drawn: the newest `length - 1` inserts start none.
+    With `length` 1 this draws exactly as `sample` does until the buffer is full."""
+    capacity = jax.tree.leaves(state.data)[0].shape[0]
+    starts = jnp.maximum(state.size - (length - 1) * stride, 1)
+    oldest = jnp.where(state.size < capacity, 0, state.insert_position)
+    offset = jax.random.randint(key, shape, 0, starts)
+    index = (oldest + offset[..., None] + stride * jnp.arange(length)) % capacity
+    return jax.tree.map(lambda buf: buf[index], state.data)
+
+
 def row_bytes(example: Any) -> int:
     return int(sum(math.prod(np.shape(x)) * np.dtype(jnp.asarray(x).dtype).itemsize for x in jax.tree.leaves(example)))

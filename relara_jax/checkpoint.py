@@ -185,10 +185,17 @@ def checksums(tree) -> dict[str, list[int]]:
 
 # -- the state's pieces --------------------------------------------------------------------------
 def actors_of(state) -> dict:
-    """Both agents' actor parameters ([runs, ...] leaves); the reward agent's only when it exists."""
-    out = {"policy_agent": state.runs.policy_agent.actor_params}
+    """Both agents' actor parameters ([runs, ...] leaves); the reward agent's only when it exists.
+    A run that normalises its observations gives each as `{"net": ..., "obs_norm": ...}`, the
+    parameters of `networks.Normalized`."""
+    obs_norm = getattr(state.runs, "obs_norm", None)
+
+    def actor(params):
+        return params if obs_norm is None else {"net": params, "obs_norm": obs_norm}
+
+    out = {"policy_agent": actor(state.runs.policy_agent.actor_params)}
     if state.runs.reward_agent is not None:
-        out["reward_agent"] = state.runs.reward_agent.actor_params
+        out["reward_agent"] = actor(state.runs.reward_agent.actor_params)
     return out
 
 

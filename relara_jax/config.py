@@ -49,6 +49,8 @@ class AgentConfig:
     tau: float = 0.005
     entropy: str = "autotune"  # "autotune" | "off" (α = 0)
     target_entropy: float | None = None  # None: -|A|
+    alpha_init: float = 1.0  # the entropy coefficient α at the start (log α = 0: the authors' code)
+    critic_layer_norm: bool = False  # LayerNorm before each hidden ReLU of both critics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +151,15 @@ class TrainConfig:
     grad_steps: int = 1  # gradient steps of each agent per iteration (one vmapped env step)
     chunk_steps: int = 10_000  # env steps per compiled chunk; one metrics row per chunk
     gamma: float = 0.99
+    # n-step returns for both agents' critic targets: the sum stops at a termination and at a
+    # truncation (which bootstraps, with `bootstrap_truncation`); 1 is the paper's one-step target.
+    n_step: int = 1
+    # Running observation normalisation (clipped to ±10), its statistics in the train state and
+    # shared by both agents' inputs; the replay buffers keep raw observations.
+    normalize_obs: bool = False
+    # Each env's first episode is cut at a uniformly drawn point of its time limit, so episode
+    # ends (and the replay buffer's contents) spread evenly over time; later episodes run whole.
+    stagger_starts: bool = False
     shaping: str = "per_sample"  # the paper's Eq. 5; "batch_mean" reproduces the authors' code
     bootstrap_truncation: bool = True  # False: the authors' code treats time limits as terminal
     # Precision of float32 matrix products inside the compiled chunk (jax.default_matmul_precision):
@@ -342,6 +353,7 @@ class TrainConfig:
             "num_envs": self.num_envs,
             "grad_steps": self.grad_steps,
             "chunk_steps": self.chunk_steps,
+            "n_step": self.n_step,
         }
         for agent_name, agent in (("policy_agent", self.policy_agent), ("reward_agent", self.reward_agent)):
             positive.update(
@@ -355,6 +367,13 @@ class TrainConfig:
         for key, value in positive.items():
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"{key} must be a positive integer, got {value!r}")
+        switches = {"normalize_obs": self.normalize_obs, "stagger_starts": self.stagger_starts,
+                    "bootstrap_truncation": self.bootstrap_truncation,
+                    "policy_agent.critic_layer_norm": self.policy_agent.critic_layer_norm,
+                    "reward_agent.critic_layer_norm": self.reward_agent.critic_layer_norm}
+        for key, value in switches.items():
+            if not isinstance(value, bool):
+                raise ConfigError(f"{key} must be true or false, got {value!r}")
         for key in ("checkpoint_every", "keep_checkpoints"):
             value = getattr(self, key)
             low = 0 if key == "checkpoint_every" else 1
@@ -390,6 +409,13 @@ class TrainConfig:
                     raise ConfigError(f"{agent_name}.{key} must be positive{' and at most 1' if key == 'tau' else ''}, got {value!r}")
             if agent.burn_in < 0:
                 raise ConfigError(f"{agent_name}.burn_in must be >= 0, got {agent.burn_in!r}")
+            if isinstance(agent.alpha_init, bool) or not isinstance(agent.alpha_init, (int, float)) or not agent.alpha_init > 0:
+                raise ConfigError(f"{agent_name}.alpha_init must be positive, got {agent.alpha_init!r}")
+            if agent.burn_in < (self.n_step - 1) * self.num_envs:
+                raise ConfigError(
+                    f"{agent_name}.burn_in ({agent.burn_in}) must cover the n_step - 1 = {self.n_step - 1} iterations an "
+                    f"n-step target looks ahead: at least {(self.n_step - 1) * self.num_envs} env steps with {self.num_envs} envs"
+                )
         widths = tuple(self.policy_agent.hidden) + (self.reward_agent.width, self.reward_agent.blocks)
         if not self.policy_agent.hidden or any(isinstance(w, bool) or not isinstance(w, int) or w <= 0 for w in widths):
             raise ConfigError(

@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from relara_jax.normalization import normalize, running_stats
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -48,25 +50,34 @@ class TorchDense(nn.Module):
         return x.astype(self.dtype) @ kernel.astype(self.dtype) + bias.astype(self.dtype)
 
 
+def _norm(x, layer_norm: bool, dtype, name: str | None = None):
+    """LayerNorm (scale and bias, float32 parameters) where `layer_norm` is set, else `x`."""
+    return nn.LayerNorm(dtype=dtype, name=name)(x) if layer_norm else x
+
+
 class MLPTrunk(nn.Module):
     hidden: Sequence[int] = (256, 256)
     dtype: jnp.dtype = jnp.float32
+    layer_norm: bool = False  # LayerNorm between each Linear and its ReLU
 
     @nn.compact
     def __call__(self, x):
         for width in self.hidden:
-            x = nn.relu(TorchDense(width, self.dtype)(x))
+            x = nn.relu(_norm(TorchDense(width, self.dtype)(x), self.layer_norm, self.dtype))
         return x
 
 
 class ResidualBlock(nn.Module):
     width: int = 256
     dtype: jnp.dtype = jnp.float32
+    layer_norm: bool = False  # LayerNorm after fc1 and after fc2, before the ReLUs and the skip
 
     @nn.compact
     def __call__(self, x):
-        hidden = nn.relu(TorchDense(self.width, self.dtype, name="fc1")(x))
-        return nn.relu(TorchDense(self.width, self.dtype, name="fc2")(hidden) + x.astype(self.dtype))
+        ln = self.layer_norm
+        hidden = nn.relu(_norm(TorchDense(self.width, self.dtype, name="fc1")(x), ln, self.dtype, "norm1"))
+        out = _norm(TorchDense(self.width, self.dtype, name="fc2")(hidden), ln, self.dtype, "norm2")
+        return nn.relu(out + x.astype(self.dtype))
 
 
 class ResidualTrunk(nn.Module):
@@ -76,13 +87,14 @@ class ResidualTrunk(nn.Module):
     blocks: int = 3
     out: int = 128
     dtype: jnp.dtype = jnp.float32
+    layer_norm: bool = False  # in every block and before the last ReLU
 
     @nn.compact
     def __call__(self, x):
         x = TorchDense(self.width, self.dtype)(x)
         for _ in range(self.blocks):
-            x = ResidualBlock(self.width, self.dtype)(x)
-        return nn.relu(TorchDense(self.out, self.dtype)(x))
+            x = ResidualBlock(self.width, self.dtype, self.layer_norm)(x)
+        return nn.relu(_norm(TorchDense(self.out, self.dtype)(x), self.layer_norm, self.dtype))
 
 
 class GaussianActor(nn.Module):
@@ -192,26 +204,60 @@ class AgentNetworks:
 
 
 def policy_agent_networks(
-    obs_size: int, low, high, hidden: Sequence[int] = (256, 256), dtype: jnp.dtype = jnp.float32
+    obs_size: int, low, high, hidden: Sequence[int] = (256, 256), dtype: jnp.dtype = jnp.float32,
+    critic_layer_norm: bool = False,
 ) -> AgentNetworks:
     low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
     hidden = tuple(hidden)
     return AgentNetworks(
         actor=GaussianActor(MLPTrunk(hidden, dtype), int(low.shape[0])),
-        critic=TwinQ(lambda: MLPTrunk(hidden, dtype)),
+        critic=TwinQ(lambda: MLPTrunk(hidden, dtype, critic_layer_norm)),
         head=TanhGaussian(low, high),
         obs_size=obs_size,
     )
 
 
 def reward_agent_networks(
-    obs_size: int, reward_scale: float = 1.0, width: int = 256, blocks: int = 3, dtype: jnp.dtype = jnp.float32
+    obs_size: int, reward_scale: float = 1.0, width: int = 256, blocks: int = 3, dtype: jnp.dtype = jnp.float32,
+    critic_layer_norm: bool = False,
 ) -> AgentNetworks:
     """The reward agent proposes one suggested reward in [-reward_scale, reward_scale]."""
     low, high = np.full((1,), -reward_scale, np.float32), np.full((1,), reward_scale, np.float32)
     return AgentNetworks(
         actor=GaussianActor(ResidualTrunk(width, blocks, dtype=dtype), 1),
-        critic=TwinQ(lambda: ResidualTrunk(width, blocks, dtype=dtype)),
+        critic=TwinQ(lambda: ResidualTrunk(width, blocks, dtype=dtype, layer_norm=critic_layer_norm)),
         head=TanhGaussian(low, high),
         obs_size=obs_size,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class Normalized:
+    """An agent's networks behind the run's observation normaliser (`normalize_obs=true`), as
+    evaluation drives them: the actor's parameters are `{"net": ..., "obs_norm": RunningStats}`,
+    and the first `obs_size` inputs (the observation; the reward agent's action stays raw) are
+    normalised before the networks see them. Training normalises its inputs itself."""
+
+    inner: AgentNetworks
+    obs_size: int
+
+    @property
+    def head(self) -> TanhGaussian:
+        return self.inner.head
+
+    @property
+    def action_size(self) -> int:
+        return self.inner.action_size
+
+    def inputs(self, stats, x):
+        return jnp.concatenate([normalize(stats, x[..., : self.obs_size]), x[..., self.obs_size:]], axis=-1)
+
+    def init(self, key):
+        actor_params, critic_params = self.inner.init(key)
+        return {"net": actor_params, "obs_norm": running_stats((self.obs_size,))}, critic_params
+
+    def sample(self, actor_params, obs, key):
+        return self.inner.sample(actor_params["net"], self.inputs(actor_params["obs_norm"], obs), key)
+
+    def mode(self, actor_params, obs):
+        return self.inner.mode(actor_params["net"], self.inputs(actor_params["obs_norm"], obs))

@@ -40,44 +40,12 @@ from flax import struct
 
 from relara_jax import buffer, envs
 from relara_jax.config import TrainConfig
+from relara_jax.normalization import NORM_EPS, OBS_CLIP, RunningStats, normalize, running_stats, update_stats
 from relara_jax.relara import _cond_or_zeros, episode_stats, episode_summary, params_finite, scan_chunk
 
-OBS_CLIP = 10.0  # CleanRL's TransformObservation / TransformReward clips
-REWARD_CLIP = 10.0
-NORM_EPS = 1e-8  # gymnasium's epsilon inside sqrt(var + eps)
+REWARD_CLIP = 10.0  # CleanRL's TransformReward clip
 
 _adam = optax.scale_by_adam(eps=1e-5)  # CleanRL: Adam(lr, eps=1e-5); the learning rate is applied below
-
-
-# -- running statistics (gymnasium's RunningMeanStd) -------------------------------------------
-@struct.dataclass
-class RunningStats:
-    mean: jax.Array
-    var: jax.Array
-    count: jax.Array
-
-
-def running_stats(shape: Sequence[int] = ()) -> RunningStats:
-    """Fresh statistics as gymnasium starts them: mean 0, variance 1, count 1e-4."""
-    return RunningStats(jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.float32), jnp.full((), 1e-4, jnp.float32))
-
-
-def update_moments(stats: RunningStats, batch_mean, batch_var, batch_count) -> RunningStats:
-    """Chan et al.'s parallel combination of two sets of moments (`update_from_moments`)."""
-    delta = batch_mean - stats.mean
-    total = stats.count + batch_count
-    mean = stats.mean + delta * batch_count / total
-    m2 = stats.var * stats.count + batch_var * batch_count + delta**2 * stats.count * batch_count / total
-    return RunningStats(mean, m2 / total, total)
-
-
-def update_stats(stats: RunningStats, batch) -> RunningStats:
-    """Folds in a batch with a leading sample axis."""
-    return update_moments(stats, jnp.mean(batch, axis=0), jnp.var(batch, axis=0), jnp.asarray(batch.shape[0], jnp.float32))
-
-
-def normalize(stats: RunningStats, x, clip: float):
-    return jnp.clip((x - stats.mean) / jnp.sqrt(stats.var + NORM_EPS), -clip, clip)
 
 
 @struct.dataclass

@@ -28,8 +28,9 @@ from flax import struct
 
 from relara_jax import buffer, envs
 from relara_jax.config import AgentConfig, TrainConfig
-from relara_jax.losses import Losses, discount_mask, make_losses, reward_agent_obs
-from relara_jax.networks import AgentNetworks, policy_agent_networks, reward_agent_networks
+from relara_jax.losses import Losses, make_losses, nstep_batch, reward_agent_obs
+from relara_jax.networks import AgentNetworks, Normalized, policy_agent_networks, reward_agent_networks
+from relara_jax.normalization import RunningStats, normalize, running_stats, update_stats
 
 
 @struct.dataclass
@@ -88,6 +89,7 @@ class RunState:
     action: jax.Array  # the policy agent's action a_t for env_state.obs, drawn at the last step
     key: jax.Array
     hyper: Hyper
+    obs_norm: RunningStats | None = None  # `normalize_obs`: of every observation collected so far
 
 
 @struct.dataclass
@@ -228,11 +230,11 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     use_action = c.reward_agent.input == "sa"
 
     dtype = jnp.dtype(c.compute_dtype)
-    policy = policy_agent_networks(obs_size, low, high, c.policy_agent.hidden, dtype)
+    policy = policy_agent_networks(obs_size, low, high, c.policy_agent.hidden, dtype, c.policy_agent.critic_layer_norm)
     reward = (
         reward_agent_networks(
             obs_size + (action_size if use_action else 0), c.reward_agent.reward_scale, c.reward_agent.width,
-            c.reward_agent.blocks, dtype,
+            c.reward_agent.blocks, dtype, c.reward_agent.critic_layer_norm,
         )
         if use_reward_agent
         else None
@@ -253,9 +255,9 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     )
 
     # ---------------------------------------------------------------------------------------
-    def init_agent(networks: AgentNetworks, key) -> AgentState:
+    def init_agent(networks: AgentNetworks, agent_cfg: AgentConfig, key) -> AgentState:
         actor_params, critic_params = networks.init(key)
-        log_alpha = jnp.zeros((), jnp.float32)
+        log_alpha = jnp.full((), np.log(agent_cfg.alpha_init), jnp.float32)
         return AgentState(
             actor_params=actor_params,
             critic_params=critic_params,
@@ -269,26 +271,33 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     def init_run(key, hyper) -> RunState:
         key_env, key_policy, key_reward, key_action, key_run = jax.random.split(key, 5)
         env_state = env.reset(key_env)
+        if c.stagger_starts:
+            env_state = envs.stagger_starts(env_state, jax.random.fold_in(key_env, 1), episode_length)
         # The first action: uniform during the burn-in; without one, `init` draws it from the
         # freshly initialised actor.
         action = policy.head.uniform(key_action, (c.num_envs,))
         return RunState(
-            policy_agent=init_agent(policy, key_policy),
-            reward_agent=init_agent(reward, key_reward) if use_reward_agent else None,
+            policy_agent=init_agent(policy, pa_cfg, key_policy),
+            reward_agent=init_agent(reward, ra_cfg, key_reward) if use_reward_agent else None,
             policy_buffer=buffer.init(policy_row, pa_capacity),
             reward_buffer=buffer.init(reward_row, ra_capacity) if use_reward_agent else None,
             env_state=env_state,
             action=action,
             key=key_run,
             hyper=Hyper(**hyper),
+            obs_norm=update_stats(running_stats((obs_size,)), env_state.obs) if c.normalize_obs else None,
         )
+
+    def seen(run: RunState, obs):
+        """An observation as the networks see it: normalised with the run's statistics, or raw."""
+        return normalize(run.obs_norm, obs) if c.normalize_obs else obs
 
     def init(keys, hyper) -> TrainState:
         runs = jax.vmap(init_run)(keys, hyper)
         if pa_cfg.burn_in == 0:  # the first action needs the freshly initialised actor
             def first_action(run):
                 key, sub = jax.random.split(run.key)
-                action = policy.sample(run.policy_agent.actor_params, run.env_state.obs, sub)[0]
+                action = policy.sample(run.policy_agent.actor_params, seen(run, run.env_state.obs), sub)[0]
                 return run.replace(action=action, key=key)
 
             runs = jax.vmap(first_action)(runs)
@@ -308,20 +317,22 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
                 env_steps < ra_cfg.burn_in,
                 lambda: reward.head.uniform(key_suggest, (c.num_envs,)),
                 lambda: reward.sample(
-                    run.reward_agent.actor_params, reward_agent_obs(obs, action, use_action), key_suggest
+                    run.reward_agent.actor_params, reward_agent_obs(seen(run, obs), action, use_action), key_suggest
                 )[0],
             )[..., 0]
 
         # STEP ENVIRONMENTS
         env_state = env.step(run.env_state, action)
         final_obs = env_state.info["final_obs"]
+        if c.normalize_obs:  # every observation joins the statistics before a network sees it
+            run = run.replace(obs_norm=update_stats(run.obs_norm, env_state.obs))
 
         # NEXT ACTION: drawn at s_{t+1}; the same noise at the true final observation gives
         # the next action the reward agent stores (identical unless the episode ended).
         def policy_next():
             params = run.policy_agent.actor_params
-            taken = policy.sample(params, env_state.obs, key_next)[0]
-            at_final = policy.sample(params, final_obs, key_next)[0]
+            taken = policy.sample(params, seen(run, env_state.obs), key_next)[0]
+            at_final = policy.sample(params, seen(run, final_obs), key_next)[0]
             return taken, at_final
 
         def uniform_next():
@@ -422,12 +433,10 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         reward_actor = run.reward_agent.actor_params if use_reward_agent else None
         hyper = run.hyper
         beta = shaping_weight(hyper, env_steps)
-        mask = discount_mask(batch, hyper.bootstrap_truncation)
 
         def critic_loss(critic_params, target_params, actor_params, alpha, key):
             return losses.policy_critic(
-                critic_params, target_params, actor_params, alpha, reward_actor, batch, key, beta, hyper.gamma, mask,
-                hyper.batch_mean,
+                critic_params, target_params, actor_params, alpha, reward_actor, batch, key, beta, hyper.batch_mean,
             )
 
         return sac_update(
@@ -436,10 +445,8 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         )
 
     def update_reward_agent(run: RunState, batch, update_index, key):
-        mask = discount_mask(batch, run.hyper.bootstrap_truncation)
-
         def critic_loss(critic_params, target_params, actor_params, alpha, key):
-            return losses.reward_critic(critic_params, target_params, actor_params, alpha, batch, key, run.hyper.gamma, mask)
+            return losses.reward_critic(critic_params, target_params, actor_params, alpha, batch, key)
 
         return sac_update(
             run.reward_agent, ra_cfg, ra_target_entropy, critic_loss, losses.reward_actor, batch, update_index, key,
@@ -469,11 +476,17 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         return run, metrics
 
     def sample_batches(run: RunState, key):
+        """Each agent's `grad_steps` batches of `nstep_batch` form, observations as seen."""
         key_policy, key_reward = jax.random.split(key)
-        policy_batch = buffer.sample(run.policy_buffer, key_policy, (c.grad_steps, pa_cfg.batch_size))
-        reward_batch = (
-            buffer.sample(run.reward_buffer, key_reward, (c.grad_steps, ra_cfg.batch_size)) if use_reward_agent else None
-        )
+
+        def draw(buf, key, batch_size):
+            runs = buffer.sample_sequences(buf, key, (c.grad_steps, batch_size), c.n_step, c.num_envs)
+            fold = jax.vmap(nstep_batch, in_axes=(0, None, None))
+            batch = fold(runs, run.hyper.gamma, run.hyper.bootstrap_truncation)
+            return {k: seen(run, v) if k in ("obs", "next_obs", "step_obs") else v for k, v in batch.items()}
+
+        policy_batch = draw(run.policy_buffer, key_policy, pa_cfg.batch_size)
+        reward_batch = draw(run.reward_buffer, key_reward, ra_cfg.batch_size) if use_reward_agent else None
         return policy_batch, reward_batch
 
     # ---------------------------------------------------------------------------------------
@@ -548,8 +561,8 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     return Trainer(
         config=c,
         env=env,
-        policy_networks=policy,
-        reward_networks=reward,
+        policy_networks=Normalized(policy, obs_size) if c.normalize_obs else policy,
+        reward_networks=Normalized(reward, obs_size) if c.normalize_obs and use_reward_agent else reward,
         losses=losses,
         init=jax.jit(init),
         chunk=jax.jit(chunk, donate_argnums=0),

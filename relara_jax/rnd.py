@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from relara_jax import ppo
+from relara_jax import normalization, ppo
 from relara_jax.config import TrainConfig
 from relara_jax.relara import params_finite
 
@@ -84,11 +84,11 @@ def rnd_networks(obs_size: int, hidden: Sequence[int] = (256, 256), features: in
     return RNDNetworks(RNDNet(tuple(hidden), int(features)), obs_size)
 
 
-def rnd_obs(stats: ppo.RunningStats, obs):
-    return ppo.normalize(stats, obs, RND_OBS_CLIP)
+def rnd_obs(stats: normalization.RunningStats, obs):
+    return normalization.normalize(stats, obs, RND_OBS_CLIP)
 
 
-def normalize_intrinsic(int_return, stats: ppo.RunningStats, bonus, int_gamma):
+def normalize_intrinsic(int_return, stats: normalization.RunningStats, bonus, int_gamma):
     """Scales a rollout's raw bonus [T, N] by the running std of the non-episodic discounted
     intrinsic return, filtered step by step per env from the carried `int_return` [N].
     Returns (int_return, stats, scaled bonus)."""
@@ -97,8 +97,8 @@ def normalize_intrinsic(int_return, stats: ppo.RunningStats, bonus, int_gamma):
         return running, running
 
     int_return, filtered = jax.lax.scan(body, int_return, bonus)
-    stats = ppo.update_moments(stats, jnp.mean(filtered), jnp.var(filtered), jnp.asarray(filtered.size, jnp.float32))
-    return int_return, stats, bonus / jnp.sqrt(stats.var + ppo.NORM_EPS)
+    stats = normalization.update_moments(stats, jnp.mean(filtered), jnp.var(filtered), jnp.asarray(filtered.size, jnp.float32))
+    return int_return, stats, bonus / jnp.sqrt(stats.var + normalization.NORM_EPS)
 
 
 def advantages(trajectory, last_value, int_reward, config: TrainConfig, int_coef):
@@ -148,9 +148,9 @@ class RNDState:
     target_params: Any  # fixed
     predictor_params: Any
     predictor_opt_state: Any
-    obs_norm: ppo.RunningStats  # of the raw observations, for the RND networks
+    obs_norm: normalization.RunningStats  # of the raw observations, for the RND networks
     int_return: jax.Array  # [num_envs] non-episodic discounted intrinsic return
-    int_return_stats: ppo.RunningStats  # of those returns (scalar)
+    int_return_stats: normalization.RunningStats  # of those returns (scalar)
 
 
 @struct.dataclass
@@ -186,9 +186,9 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     update = ppo.make_update(c, make_rnd_loss(networks, exploration, c))
     learning_rate = float(p.learning_rate[0])
 
-    def random_obs_stats(key) -> ppo.RunningStats:
+    def random_obs_stats(key) -> normalization.RunningStats:
         """The RND normaliser after `obs_norm_init_steps` steps of uniform random actions."""
-        stats = ppo.running_stats((obs_size,))
+        stats = normalization.running_stats((obs_size,))
         if r.obs_norm_init_steps == 0:
             return stats
         key_reset, key_actions = jax.random.split(key)
@@ -199,7 +199,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             return env_state, env_state.obs
 
         _, obs = jax.lax.scan(step, env.reset(key_reset), jax.random.split(key_actions, r.obs_norm_init_steps))
-        return ppo.update_stats(stats, obs.reshape(-1, obs_size))
+        return normalization.update_stats(stats, obs.reshape(-1, obs_size))
 
     def init_run(key, int_coef) -> RunState:
         key_env, key_networks, key_rnd, key_warmup, key_run = jax.random.split(key, 5)
@@ -216,7 +216,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
                 predictor_opt_state=ppo._adam.init(predictor),
                 obs_norm=random_obs_stats(key_warmup),
                 int_return=jnp.zeros((c.num_envs,), jnp.float32),
-                int_return_stats=ppo.running_stats(()),
+                int_return_stats=normalization.running_stats(()),
             ),
             key=key_run,
             hyper=Hyper(int_coef=jnp.asarray(int_coef, jnp.float32)),
@@ -235,7 +235,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         state = run.rnd
         bonus = exploration.bonus(state.target_params, state.predictor_params, rnd_obs(state.obs_norm, trajectory["raw_next_obs"]))
         int_return, int_return_stats, int_reward = normalize_intrinsic(state.int_return, state.int_return_stats, bonus, r.int_gamma)
-        obs_norm = ppo.update_stats(state.obs_norm, trajectory["raw_obs"].reshape(-1, obs_size))
+        obs_norm = normalization.update_stats(state.obs_norm, trajectory["raw_obs"].reshape(-1, obs_size))
 
         # ADVANTAGES
         targets = advantages(trajectory, last_value, int_reward, c, run.hyper.int_coef)

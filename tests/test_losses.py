@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _probes import constant_heads, f64, linear_agent, np_actor, np_q, np_sample
 
-from relara_jax.losses import discount_mask, make_losses, reward_agent_obs
+from relara_jax.losses import discount_mask, make_losses, nstep_batch, reward_agent_obs
 from relara_jax.networks import LOG_STD_MAX, LOG_STD_MIN, TanhGaussian
 
 B, OBS, ACT = 5, 3, 2
@@ -84,6 +84,11 @@ def test_discount_mask_bootstraps_through_truncation_and_stops_at_termination(se
     np.testing.assert_array_equal(np.asarray(mask), expected)
 
 
+def one_step(batch, gamma, bootstrap_truncation=True):
+    """The trainer's batch form of one-step transitions: runs of length 1, folded."""
+    return nstep_batch({k: jnp.asarray(v)[:, None] for k, v in batch.items()}, gamma, bootstrap_truncation)
+
+
 def policy_critic_by_hand(s, beta, gamma, alpha, mask, key, shaping):
     b = f64(s["batch"])
     key_next, key_shaping = jax.random.split(key)
@@ -110,8 +115,8 @@ def test_policy_critic_loss_by_hand(setup, shaping, beta):
     losses = make_losses(s["policy"], s["reward"], reward_input="sa")
     key = jax.random.PRNGKey(11)
     mask = discount_mask(s["batch"], True)
-    loss, metrics = losses.policy_critic(s["pa_critic"], s["pa_target"], s["pa_actor"], 0.7, s["ra_actor"], s["batch"],
-                                         key, beta, 0.9, mask, shaping == "batch_mean")
+    loss, metrics = losses.policy_critic(s["pa_critic"], s["pa_target"], s["pa_actor"], 0.7, s["ra_actor"],
+                                         one_step(s["batch"], 0.9), key, beta, shaping == "batch_mean")
     expected = policy_critic_by_hand(s, beta, 0.9, 0.7, np.asarray(mask, np.float64), key, shaping)
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
     assert np.isfinite(float(metrics["suggested_reward_mean"]))
@@ -125,8 +130,8 @@ def test_batch_mean_gradient_equals_the_broadcast_loss_gradient(setup):
     losses = make_losses(s["policy"], s["reward"], reward_input="sa")
 
     def ours(critic):  # the per-run switch as the trainer passes it: a traced 1.0
-        return losses.policy_critic(critic, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"], s["batch"], key,
-                                    beta, gamma, mask, jnp.float32(1.0))[0]
+        return losses.policy_critic(critic, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"], one_step(s["batch"], gamma),
+                                    key, beta, jnp.float32(1.0))[0]
 
     def broadcast(critic):
         key_next, key_shaping = jax.random.split(key)
@@ -144,7 +149,7 @@ def test_batch_mean_gradient_equals_the_broadcast_loss_gradient(setup):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     # and it differs from the per-sample gradient: the quirk changes the learning signal
     g_per = jax.grad(lambda c: losses.policy_critic(c, s["pa_target"], s["pa_actor"], alpha, s["ra_actor"],
-                                                    s["batch"], key, beta, gamma, mask, jnp.float32(0.0))[0])(s["pa_critic"])
+                                                    one_step(s["batch"], gamma), key, beta, jnp.float32(0.0))[0])(s["pa_critic"])
     # (bias gradients agree, as both targets have the same batch mean; kernel gradients do not)
     assert any(not np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_ours), strict=False))
 
@@ -159,7 +164,7 @@ def test_reward_critic_loss_by_hand(setup, reward_input):
     losses = make_losses(s["policy"], reward, reward_input=reward_input)
     key, gamma, alpha = jax.random.PRNGKey(9), 0.95, 0.3
     mask = discount_mask(s["batch"], True)
-    loss, _ = losses.reward_critic(critic, target_critic, actor, alpha, s["batch"], key, gamma, mask)
+    loss, _ = losses.reward_critic(critic, target_critic, actor, alpha, one_step(s["batch"], gamma), key)
 
     b = f64(s["batch"])
     use_action = reward_input == "sa"
