@@ -14,8 +14,8 @@ passed (at least 3 calls); the figure is the median call. Every program compiles
 `--compile-workers` threads. Writes JSON rows as they come (a run cut off keeps them) and
 the `physics` section of `--doc`.
 
-    python experiments/bench_physics.py --json <dir>/bench_physics.json --doc <dir>/performance.md
-    python experiments/bench_physics.py --quick          # CPU smoke run: tiny batches
+    python -m experiments.bench_physics --json <dir>/bench_physics.json --doc <dir>/performance.md
+    python -m experiments.bench_physics --quick          # CPU smoke run: tiny batches
 """
 
 from __future__ import annotations

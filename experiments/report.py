@@ -97,6 +97,7 @@ COMMANDS = {
     "batch": "python -m experiments.studies batch --tasks ant_far mountain_car --seeds 5 --total-steps 1e6",
     "sweep_preset": ("python -m experiments.studies sweep_preset --tasks ant_far ant_stand "
                      f"--seeds {studies.STUDY_SEEDS['sweep_preset']} --total-steps 1e6"),
+    "recipe": "python -m experiments.studies recipe --seeds 5 --tasks <task> --total-steps <the task's budget>",
 }
 # Figure 4's five stages: the recorded chunk nearest to each of these env steps (the paper names
 # two of its stages in the text, the reward agent's burn-in before 50,000 steps and 100,000).
@@ -867,11 +868,105 @@ def section_figure4(results, data, doc_dir):
     return "\n".join(body)
 
 
+def time_to_goal(chunks, metric, threshold):
+    """Seconds from the command's start (compile included) to the first chunk whose `metric`
+    reaches `threshold`; NaN if none does."""
+    for c in chunks:
+        value = c.get(metric, float("nan"))
+        if isinstance(value, float) and value >= threshold:
+            return c["compile_s"] + c["wall_time"]
+    return float("nan")
+
+
+def wall_clock_area(chunks, horizon):
+    """The mean return over the first `horizon` train seconds: the area under the return curve
+    against wall clock (trapezoids over the chunks, NaN chunks left out), divided by the
+    seconds it covers."""
+    points = [(c["wall_time"], c["episode_return_mean"]) for c in chunks
+              if c["wall_time"] <= horizon and math.isfinite(c["episode_return_mean"])]
+    if len(points) < 2:
+        return points[0][1] if points else float("nan")
+    area = sum((t1 - t0) * (v0 + v1) / 2 for (t0, v0), (t1, v1) in zip(points, points[1:], strict=False))
+    return area / (points[-1][0] - points[0][0])
+
+
+def recipe_cells(task, rows, horizon):
+    """One recipe row's figures on one task: final metric and return, wall-clock area, time to the
+    goal (median over seeds, and how many reached it), env steps/s per run, env steps."""
+    metric, threshold = studies.RECIPE_GOALS[task]
+    runs = by_run(rows)
+    final_metric, reached, times, areas = [], 0, [], []
+    for chunks in runs.values():
+        tail = chunks[-max(1, math.ceil(0.1 * len(chunks))):]
+        value = _mean([c.get(metric, float("nan")) for c in tail])
+        final_metric.append(value)
+        reached += int(value >= threshold)
+        times.append(time_to_goal(chunks, metric, threshold))
+        areas.append(wall_clock_area(chunks, horizon))
+    _, final, steps = run_stats(rows)
+    reached_times = _finite(times)
+    return {
+        "final": fmt(mean_se(final_metric)) if metric != "episode_return_mean" else fmt(final),
+        "return": fmt(final), "goal": f"{reached} of {len(runs)}", "area": fmt(mean_se(areas)),
+        "time": f"{median(reached_times):.0f} s ({len(reached_times)} of {len(runs)})" if reached_times else "not reached",
+        "rate": bu.fmt_rate(median([r["steps_per_s"] for r in rows])), "steps": steps,
+    }
+
+
+def section_recipe(results, data, doc_dir):
+    study = data.get("recipe", {})
+    lines, cards = header_lines(results, "recipe", study, COMMANDS["recipe"])
+    candidates = bu.markdown_table(["candidate", "overrides on the default preset"],
+                                   [[f"`{name}`", " ".join(f"`{o}`" for o in overrides) or "none"]
+                                    for name, overrides in studies.RECIPES.items()])
+    out = ["## The parallel recipe", "", *lines, "", candidates, ""]
+    if not study:
+        return "\n".join(out)
+    header = ["task", "candidate", "algo", "final goal metric", "goal met (last 10%)", "final return",
+              "mean return over the first T s", "time to goal, from the start", "env steps/s per run", "env steps"]
+    table, plots = [], []
+    for task in studies.RECIPE_TASKS:
+        present = [(name, algo) for name in studies.RECIPES for algo, _ in studies.RECIPE_ALGOS
+                   if (task, studies.recipe_variant(name, algo)) in study]
+        if not present:
+            continue
+        series = [(f"{name} {algo}", study[(task, studies.recipe_variant(name, algo))]) for name, algo in present]
+        horizon = min(max(r["wall_time"] for r in rows) for _, rows in series)
+        for (name, algo), (_, rows) in zip(present, series, strict=True):
+            cells = recipe_cells(task, rows, horizon)
+            table.append([f"`{task}`", f"`{name}`", algo, cells["final"], cells["goal"], cells["return"],
+                          cells["area"], cells["time"], cells["rate"], f"{cells['steps']:,}"])
+        png = os.path.join("plots", f"recipe_{task}.png")
+        plot_recipe(os.path.join(doc_dir, png), task, series)
+        plots.append(f"![{task}: return against wall clock and env steps]({png})")
+    metric_note = ("Goals (issue: the default command solves the task): " + "; ".join(
+        f"`{t}` {m.replace('episode_return_mean', 'return').replace('_rate', '')} ≥ {v:g}"
+        for t, (m, v) in studies.RECIPE_GOALS.items()) + ". Final figures: the last 10% of chunks, mean ± s.e. over "
+        "seeds. T is the shortest training time among a task's rows. Time to goal: compile plus training seconds to the "
+        "first chunk at the goal, the median over the seeds that reached it.")
+    return "\n".join([*out, metric_note, "", bu.markdown_table(header, table), "", *plots, "",
+                      honesty(cards, results, "recipe"), ""])
+
+
+def plot_recipe(path, task, series):
+    """Return against train wall clock (left) and env steps (right), one line per candidate."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4), dpi=100)
+    for label, rows in series:
+        _draw_curve(axes[0], rows, label, wall_clock=True)
+        _draw_curve(axes[1], rows, label)
+    axes[0].set_title(f"{task}: against wall clock")
+    axes[1].set_title(f"{task}: against env steps")
+    axes[1].legend(fontsize=7)
+    _save(plt, fig, path)
+
+
 SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
             ("results-figure4", section_figure4), ("results-alpha", section_alpha), ("results-batch", section_batch),
-            ("results-sweep_preset", section_sweep_preset), ("results-wallclock", section_wallclock))
+            ("results-sweep_preset", section_sweep_preset), ("results-wallclock", section_wallclock),
+            ("results-recipe", section_recipe))
 
 
 def main(argv=None) -> int:

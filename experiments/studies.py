@@ -1,16 +1,17 @@
 """The paper-reproduction studies: one command per study; variants share compiled programs.
 
-    python experiments/studies.py table1  [--tasks ant_far mountain_car] [--seeds 5] [--total-steps 1e6] [--variants relara sac td3 ppo rnd]
-    python experiments/studies.py table2  # reward_agent.input = sa vs s
-    python experiments/studies.py table3  # reward_agent.active = always / first_half / second_half
-    python experiments/studies.py table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
-    python experiments/studies.py quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
-    python experiments/studies.py presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
-    python experiments/studies.py batch --tasks ant_far mountain_car  # the default preset vs less work per gradient step (docs/performance.md's candidates)
-    python experiments/studies.py sweep_preset --tasks ant_far ant_stand  # 32 seeds: the default preset vs preset=sweep at equal wall clock
-    python experiments/studies.py alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
-    python experiments/studies.py figure4  # mountain_car: the suggested reward over the car position, every chunk
-    python experiments/studies.py table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
+    python -m experiments.studies table1  [--tasks ant_far mountain_car] [--seeds 5] [--total-steps 1e6] [--variants relara sac td3 ppo rnd]
+    python -m experiments.studies table2  # reward_agent.input = sa vs s
+    python -m experiments.studies table3  # reward_agent.active = always / first_half / second_half
+    python -m experiments.studies table4  # beta = 0.1 ... 0.5, one vmapped program (seeds x betas) per task
+    python -m experiments.studies quirks  # shaping=batch_mean and bootstrap_truncation=false vs the default
+    python -m experiments.studies presets --tasks mountain_car ant_far --total-steps 102400  # preset=parallel vs preset=paper
+    python -m experiments.studies batch --tasks ant_far mountain_car  # the default preset vs less work per gradient step (docs/performance.md's candidates)
+    python -m experiments.studies sweep_preset --tasks ant_far ant_stand  # 32 seeds: the default preset vs preset=sweep at equal wall clock
+    python -m experiments.studies alpha    # alpha_lr 3e-3 instead of 1e-4 for the SAC-family agents (not in the paper)
+    python -m experiments.studies recipe --total-steps 4e6  # candidate parallel recipes, ReLara and SAC, on the four tuning tasks
+    python -m experiments.studies figure4  # mountain_car: the suggested reward over the car position, every chunk
+    python -m experiments.studies table2 table3 table4 quirks  # several studies, one compile-ahead queue, task by task
 
 Every variant is composed with `relara_jax.cli.compose` (the same overrides as
 `python -m relara_jax.train`), trained once with all its seeds vmapped, and its metric rows
@@ -72,6 +73,31 @@ def batch_sizes(num_envs: int, grad_steps: int, batch: int) -> list[str]:
             f"reward_agent.batch_size={batch}"]
 
 
+# The recipe study's candidates (issue "the default command solves the task"): name -> overrides on
+# top of the default preset. Each trains as ReLara (β = 0.2) and as SAC. `base` is the default
+# preset; `modern` adds what massively parallel off-policy trainers use (FastTD3, FastSAC, PQL:
+# a small initial α, 3-step returns, LayerNorm critics, normalised observations, staggered
+# starts); the `rr*` candidates raise the replay ratio (gradient steps x batch / envs) from 6.
+MODERN = ["policy_agent.alpha_init=0.01", "n_step=3", "policy_agent.critic_layer_norm=true",
+          "reward_agent.critic_layer_norm=true", "normalize_obs=true", "stagger_starts=true"]
+RECIPES: dict[str, list[str]] = {
+    "base": [],
+    "modern": MODERN,
+    "modern_rr24": MODERN + batch_sizes(2048, 12, 4096),
+    "modern_rr48": MODERN + batch_sizes(1024, 12, 4096),
+}
+RECIPE_TASKS = ("ant_far", "walker_keep", "humanoid_keep", "mountain_car")  # the tuning tasks; the rest are held out
+RECIPE_ALGOS = (("relara", ["beta=0.2"]), ("sac", ["reward_agent=off"]))
+# Each tuning task's goal (metric, threshold): a run reaches it at the first chunk whose metric is
+# at least the threshold; the recipe issue asks for it in the last 10% of chunks.
+RECIPE_GOALS = {"ant_far": ("success_rate", 0.6), "walker_keep": ("episode_return_mean", 150.0),
+                "humanoid_keep": ("episode_return_mean", 100.0), "mountain_car": ("success_rate", 0.9)}
+
+
+def recipe_variant(recipe: str, algo: str) -> str:
+    return f"{recipe}__{algo}"
+
+
 # study -> list of (variant, overrides). `preset` is filled in per variant (the presets study sets its own).
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "table1": [("relara", ["beta=0.2"]), ("sac", ["reward_agent=off"]), ("td3", ["algo=td3"]), ("ppo", ["algo=ppo"]),
@@ -106,11 +132,13 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "alpha": [("sac", ["reward_agent=off", "policy_agent.alpha_lr=3e-3"]),
               ("relara", ["beta=0.2", "policy_agent.alpha_lr=3e-3", "reward_agent.alpha_lr=3e-3"]),
               ("relara_ra_no_entropy", ["beta=0.2", "policy_agent.alpha_lr=3e-3", "reward_agent.entropy=off"])],
+    "recipe": [(recipe_variant(recipe, algo), extra + overrides) for recipe, overrides in RECIPES.items()
+               for algo, extra in RECIPE_ALGOS],
     # Figure 4: chunks of 10 iterations, so the suggestion field is recorded at 50 stages of 1M steps.
     "figure4": [("relara", ["beta=0.2", "chunk_steps=20480"])],
 }
 # Studies that only make sense on some tasks (the default of --tasks for them).
-STUDY_TASKS = {"figure4": ("mountain_car",)}
+STUDY_TASKS = {"figure4": ("mountain_car",), "recipe": RECIPE_TASKS}
 # Seeds per variant when --seeds is not given, and the studies whose seeds default to other than that
 # (a sweep study is about many vmapped runs).
 DEFAULT_SEEDS = 5

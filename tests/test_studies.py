@@ -416,3 +416,54 @@ def test_log_axis_ticks_are_short_numbers_at_1_2_5_and_minor_ticks_are_unlabelle
     assert labels(wide, "major") == ["10k", "100k", "1M"]
     assert labels(narrow, "minor") == labels(wide, "minor") == []
     plt.close(fig)
+
+
+def test_recipe_study_composes_every_candidate_on_the_tuning_tasks(capsys):
+    assert studies.main(["recipe", "--dry-run", "--seeds", "5"]) == 0
+    printed = capsys.readouterr().out
+    for task in studies.RECIPE_TASKS:
+        for recipe in studies.RECIPES:
+            for algo, _ in studies.RECIPE_ALGOS:
+                assert f"recipe {task} {studies.recipe_variant(recipe, algo)}: env={task}" in printed
+    assert "ant_stand" not in printed  # the held-out tasks are not tuned on
+    modern = [line for line in printed.splitlines() if line.startswith("recipe ant_far modern_rr48__sac:")][0]
+    assert "reward_agent=off" in modern and "num_envs=1024" in modern and "n_step=3" in modern
+
+
+def test_recipe_report_times_each_run_to_its_goal_from_the_start(tmp_path):
+    """Synthetic recipe CSVs: time to the goal counts the compile; the area is over the shortest run."""
+    out = tmp_path / "results" / "recipe"
+    out.mkdir(parents=True)
+    columns = ["variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall_time", "steps_per_s",
+               "episode_return_mean", "success_rate", "compile_s", "card", "date"]
+
+    def write(variant, success, returns, walls, compile_s):
+        with (out / f"mountain_car__{variant}.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(columns)
+            for chunk, wall in enumerate(walls):
+                for run in range(2):
+                    w.writerow([variant, "mountain_car", run, run, 0.2, chunk, 1000 * (chunk + 1), wall, 500.0,
+                                returns[run][chunk], success[run][chunk], compile_s, "test card", "2026-01-01 00:00 UTC"])
+
+    # run 0 reaches 0.9 at its second chunk (wall 20 s), run 1 never
+    write("base__relara", [[0.1, 0.95, 1.0], [0.0, 0.2, 0.5]], [[0.0, 10.0, 20.0], [0.0, 0.0, 4.0]], [10.0, 20.0, 30.0], 40.0)
+    write("modern__sac", [[0.9, 1.0], [0.95, 1.0]], [[0.0, 30.0], [10.0, 30.0]], [5.0, 10.0], 30.0)
+    doc = tmp_path / "results.md"
+    assert report.main(["--results", str(tmp_path / "results"), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    section = text[text.index("<!-- BEGIN results-recipe -->"):text.index("<!-- END results-recipe -->")]
+    assert "## The parallel recipe" in section and "`modern_rr48`" in section
+    rows = {}
+    for line in section.splitlines():
+        if line.startswith("| `mountain_car`"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[(cells[1], cells[2])] = cells
+    base, modern = rows[("`base`", "relara")], rows[("`modern`", "sac")]
+    assert base[4] == "1 of 2" and modern[4] == "2 of 2"  # final success (last chunk) at least 0.9
+    assert base[7] == "60 s (1 of 2)"  # compile 40 s + 20 s of training
+    assert modern[7] == "35 s (2 of 2)"  # the upper median of 35 and 35
+    # the mean return over the first T = 10 s: base has one chunk by then (run 0: 0, run 1: 0); modern
+    # (5 s, 0) to (10 s, 30) gives 15, and (10, 30) gives 20
+    assert base[6].startswith("0.00") and modern[6] == "17.50 ± 2.50"
+    assert (tmp_path / "plots" / "recipe_mountain_car.png").stat().st_size > 0

@@ -16,6 +16,9 @@ chunk_steps: 10000        # env steps per compiled chunk (one metrics row per ch
 gamma: 0.99
 shaping: per_sample       # per_sample (paper Eq. 5) | batch_mean (the authors' code, quirk 1)
 bootstrap_truncation: true  # false: treat time limits as terminal (the authors' code, quirk 2)
+n_step: 1                 # n-step returns for both agents' critic targets (1: the paper's one-step target)
+normalize_obs: false      # running observation normalisation, shared by both agents' inputs
+stagger_starts: false     # cut each env's first episode at a random point of its time limit
 variants: []              # runs that differ in beta, shaping, bootstrap_truncation, reward_agent.active or the
                           # agents' alpha_lr, in one program: variants=[{},{shaping:batch_mean},{beta:0.4}] (x seeds)
 matmul_precision: default   # default | tensorfloat32 | bfloat16 | float32: matmul precision in the compiled chunk
@@ -40,6 +43,8 @@ policy_agent:
   tau: 0.005
   entropy: autotune       # autotune | off
   target_entropy: null    # null: -|A|
+  alpha_init: 1.0         # the entropy coefficient at the start
+  critic_layer_norm: false  # LayerNorm before each hidden ReLU of the critics
   hidden: [256, 256]      # MLP widths of the actor and of each critic
 
 reward_agent:
@@ -48,6 +53,8 @@ reward_agent:
   active: always          # always | first_half | second_half   (Table 3)
   entropy: autotune       # autotune (the authors' run script, target -1) | off (paper Table 5)
   target_entropy: null    # null: -1
+  alpha_init: 1.0
+  critic_layer_norm: false
   reward_scale: 1.0       # the suggested reward lies in [-scale, scale]
   width: 256              # residual trunk width
   blocks: 3               # residual blocks
