@@ -161,11 +161,16 @@ def run_cli(main, argv: Sequence[str] | None = None, usage=None) -> int:
         return 2
 
 
+INTERRUPTED = 130  # the exit code of a run stopped at once by a second signal
+
+
 def exit_cli(code: int):
     """Exits with `code`. After a failed checkpoint read, orbax can still have reads in flight that
-    print tracebacks into a closed event loop at shutdown; then the error line is the last word."""
+    print tracebacks into a closed event loop at shutdown; then the error line is the last word.
+    After a second signal a chunk may still be running on the device: the interpreter's shutdown
+    would wait for it, so the process ends at once (its files are closed already)."""
     checkpoint = sys.modules.get("relara_jax.checkpoint")
-    if code and checkpoint is not None and checkpoint.read_failed():
+    if code == INTERRUPTED or (code and checkpoint is not None and checkpoint.read_failed()):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

@@ -8,7 +8,9 @@ values or on request.
   back to the rows the checkpoint had seen.
 - Checkpoints: every `checkpoint_every` chunks, after the last chunk, and when `should_stop()`
   turns true (the current chunk finishes first). `StopOnSignal` turns SIGINT/SIGTERM into
-  such a stop.
+  such a stop, and a second signal into `Interrupted` within a fraction of a second: the host
+  waits for the init, the compile and each chunk in short sleeps (`_wait`), never blocked
+  inside them, and the metrics rows and checkpoints it writes are finished first.
 - Non-finite guard: a NaN/inf loss or parameter raises `NonFiniteError` (agent, quantity,
   run, env step) before that chunk's rows or any checkpoint are written.
 - `debug_nan_at_chunk=k` (test hook; the CLI reads the environment variable
@@ -20,6 +22,7 @@ Used by `python -m relara_jax.train`, by the experiments and by the tests.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import json
@@ -44,6 +47,14 @@ from relara_jax.relara import Trainer, TrainState, run_keys
 
 class NonFiniteError(RuntimeError):
     """A loss or parameter became NaN/inf; the message names the agent, the value and the step."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A second signal stopped the run at once; `run_dir` is its directory (None without one)."""
+
+    def __init__(self, run_dir: str | None):
+        super().__init__(run_dir)
+        self.run_dir = run_dir
 
 
 @dataclasses.dataclass
@@ -278,6 +289,37 @@ def chunk_rows(summary: dict[str, np.ndarray], config: TrainConfig, chunk_index:
 
 
 ChunkCallback = Callable[[int, TrainState, list[dict[str, Any]]], None]
+POLL_SECONDS = 0.05
+
+
+def _wait(work: Callable[..., Any], *args) -> Any:
+    """`work(*args)`, computed to the end (`jax.block_until_ready`) in a worker thread while
+    this thread waits in short sleeps. A signal's handler runs only in the main thread, between
+    Python steps: a main thread inside a compile would hear a second Ctrl-C only when the compile
+    ends, and not every wait inside jax checks for signals (a dispatch queued behind a running
+    chunk does not)."""
+    done = threading.Event()
+    outcome: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            outcome["value"] = jax.block_until_ready(work(*args))
+        except BaseException as error:  # raised again in the waiting thread
+            outcome["error"] = error
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="relara-jax-work", daemon=True).start()
+    while not done.wait(POLL_SECONDS):
+        pass
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
+
+
+def _finished_first(should_stop) -> contextlib.AbstractContextManager:
+    """Writes that a second signal must not cut (a metrics row, a checkpoint) run in this."""
+    return should_stop.finished_first() if isinstance(should_stop, StopOnSignal) else contextlib.nullcontext()
 
 
 def _poison(state: TrainState) -> TrainState:
@@ -317,47 +359,49 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
         create_run_dir(run_dir)
     if write:
         acquire_lock(run_dir)
-    if write and start_chunk == 0 and checkpointer is None:
-        write_config(run_dir, config)
-    if state is None:
-        state = init_state(trainer, mesh)
-
-    t0 = time.perf_counter()
-    if compiled is None:
-        compiled = lower_chunk(trainer, state, mesh).compile()
-    compile_seconds = time.perf_counter() - t0 if compile_seconds is None else compile_seconds
-
-    recorder = MetricsRecorder(run_dir, config.tensorboard, config.num_runs, metrics_purge_step) if write else None
-    if write and checkpointer is None:
-        checkpointer = Checkpointer(run_dir, config.keep_checkpoints)
-    progress = None
-    if config.progress:
-        from tqdm import tqdm
-
-        progress = tqdm(total=config.trained_steps, initial=start_chunk * config.chunk_steps, unit="step",
-                        unit_scale=True, dynamic_ncols=True, desc=config.env)
-    rows: list[dict[str, Any]] = []
-    train_seconds = 0.0
-    done = start_chunk
-    saved_at = checkpointer.latest() if checkpointer is not None else None
-    stopped = False
-
-    def save(chunks: int) -> None:
-        nonlocal saved_at
-        env_steps = chunks * config.chunk_steps
-        if checkpointer is None or saved_at == env_steps:
-            return
-        checkpointer.save(env_steps, state, {"chunk": chunks, "config": config.to_dict(),
-                                             "metrics_rows": recorder.rows if recorder is not None else 0})
-        saved_at = env_steps
-
+    recorder = progress = None
     try:
+        if write and start_chunk == 0 and checkpointer is None:
+            write_config(run_dir, config)
+        if state is None:
+            state = _wait(init_state, trainer, mesh)
+
+        t0 = time.perf_counter()
+        if compiled is None:
+            lowered = lower_chunk(trainer, state, mesh)
+            compiled = _wait(lowered.compile)
+        compile_seconds = time.perf_counter() - t0 if compile_seconds is None else compile_seconds
+
+        recorder = MetricsRecorder(run_dir, config.tensorboard, config.num_runs, metrics_purge_step) if write else None
+        if write and checkpointer is None:
+            checkpointer = Checkpointer(run_dir, config.keep_checkpoints)
+        if config.progress:
+            from tqdm import tqdm
+
+            progress = tqdm(total=config.trained_steps, initial=start_chunk * config.chunk_steps, unit="step",
+                            unit_scale=True, dynamic_ncols=True, desc=config.env)
+        rows: list[dict[str, Any]] = []
+        train_seconds = 0.0
+        done = start_chunk
+        saved_at = checkpointer.latest() if checkpointer is not None else None
+        stopped = False
+
+        def save(chunks: int) -> None:
+            nonlocal saved_at
+            env_steps = chunks * config.chunk_steps
+            if checkpointer is None or saved_at == env_steps:
+                return
+            with _finished_first(should_stop):
+                checkpointer.save(env_steps, state, {"chunk": chunks, "config": config.to_dict(),
+                                                     "metrics_rows": recorder.rows if recorder is not None else 0})
+            saved_at = env_steps
+
         if should_stop is not None and should_stop() and start_chunk < config.num_chunks:
             save(start_chunk)  # stopped while compiling: keep a checkpoint to resume from
             stopped = True
         for chunk_index in ([] if stopped else range(start_chunk, config.num_chunks)):
             t = time.perf_counter()
-            state, summary = compiled(state)
+            state, summary = _wait(compiled, state)
             summary = jax.device_get(summary)
             seconds = time.perf_counter() - t
             train_seconds += seconds
@@ -370,7 +414,8 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
             chunk = chunk_rows(summary, config, chunk_index, env_steps, seconds, train_seconds)
             rows.extend(chunk)
             if recorder is not None:
-                recorder.write(chunk)
+                with _finished_first(should_stop):
+                    recorder.write(chunk)
             done = chunk_index + 1
             every = config.checkpoint_every
             if done == config.num_chunks or (every and done % every == 0):
@@ -391,6 +436,8 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
                 save(done)
                 stopped = True
                 break
+    except KeyboardInterrupt:
+        raise Interrupted(run_dir) from None
     finally:
         if progress is not None:
             progress.close()
@@ -418,8 +465,10 @@ def resume(plan, *, trainer: Trainer | None = None, **kwargs) -> RunResult:
     acquire_lock(run_dir)  # before the metrics files are cut back
     try:
         return _resume_locked(plan, config, run_dir, trainer, **kwargs)
-    except BaseException:
+    except BaseException as error:
         release_lock(run_dir)  # a refused resume leaves the directory as it was
+        if isinstance(error, KeyboardInterrupt) and not isinstance(error, Interrupted):
+            raise Interrupted(run_dir) from None  # a second signal while the checkpoint was read
         raise
 
 
@@ -453,26 +502,45 @@ def _resume_locked(plan, config, run_dir, trainer, **kwargs) -> RunResult:
 class StopOnSignal:
     """A `should_stop` callable that turns the first SIGINT or SIGTERM into a clean stop.
 
-    The runner finishes the current chunk, writes a checkpoint and returns; a second signal
-    raises KeyboardInterrupt at once (the newest checkpoint stays as it was)."""
+    The runner finishes the current chunk, writes a checkpoint and returns. A second signal
+    raises KeyboardInterrupt at once (the runner turns it into `Interrupted`), except inside
+    `finished_first()`, whose write (a metrics row, a checkpoint) completes before it is raised:
+    the metrics files and the checkpoints are never left half written. Later signals are ignored."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self, stream=None):
         self.received: int | None = None
+        self.interrupted = False
         self._stream = stream or sys.stderr
         self._previous: dict[int, Any] = {}
+        self._writing = 0
 
     def __call__(self) -> bool:
         return self.received is not None
 
     def _handle(self, signum, frame):
-        if self.received is not None:
-            raise KeyboardInterrupt
-        self.received = signum
         name = signal.Signals(signum).name
-        print(f"\n{name} received: finishing the current chunk, then writing a checkpoint "
-              "(send it again to stop at once, without one)", file=self._stream, flush=True)
+        if self.received is None:
+            self.received = signum
+            print(f"\n{name} received: finishing the current chunk, then writing a checkpoint "
+                  "(send it again to stop at once)", file=self._stream, flush=True)
+            return
+        if self.interrupted:
+            return
+        self.interrupted = True
+        if not self._writing:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def finished_first(self):
+        self._writing += 1
+        try:
+            yield
+        finally:
+            self._writing -= 1
+        if self.interrupted and not self._writing:
+            raise KeyboardInterrupt
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():

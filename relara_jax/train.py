@@ -8,7 +8,8 @@ every `checkpoint_every` chunks and at the end; the newest `keep_checkpoints` ar
 
 - Ctrl-C or SIGTERM: the current chunk finishes, a checkpoint is written, the command prints
   `resume with: python -m relara_jax.train resume=<run_dir>` and exits 0. A second signal
-  stops at once, keeping the newest checkpoint.
+  stops within a second (exit code 130), with the metrics rows so far written and the
+  checkpoints as they were.
 - `resume=<run_dir>` continues from the newest checkpoint with the stored config; on CPU the
   result is bit-identical to the run uninterrupted. Only `total_steps` (to extend a run),
   `checkpoint_every`, `keep_checkpoints`, `progress` and `tensorboard` may change; the
@@ -25,6 +26,7 @@ import shlex
 import sys
 
 from relara_jax.cli import (
+    INTERRUPTED,
     compose,
     exit_cli,
     parse_key_values,
@@ -46,6 +48,17 @@ def _number(value) -> str:
     return "n/a" if value is None or value != value else f"{value:.4g}"
 
 
+def _interrupted_message(run_dir: str | None) -> str:
+    """What a second signal leaves: the newest checkpoint and how to resume from it, or none."""
+    from relara_jax.checkpoint import list_steps
+
+    steps = list_steps(run_dir) if run_dir is not None else []
+    if not steps:
+        return "stopped at once by a second signal, before the first checkpoint was written"
+    return (f"stopped at once by a second signal; the newest checkpoint, at env step {steps[-1]}, is kept; "
+            f"resume with: python -m relara_jax.train resume={shlex.quote(run_dir)}")
+
+
 def main(argv: list[str]) -> int:
     resume_dir, rest = split_resume(argv)
     plan = None
@@ -59,7 +72,7 @@ def main(argv: list[str]) -> int:
     setup_compilation_cache()
     import jax
 
-    from relara_jax.runner import NonFiniteError, StopOnSignal, resume, train
+    from relara_jax.runner import Interrupted, NonFiniteError, StopOnSignal, resume, train
 
     what = f"resuming {plan.run_dir} from env step {plan.step}" if plan is not None else "relara-jax"
     print(
@@ -80,9 +93,9 @@ def main(argv: list[str]) -> int:
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
-    except KeyboardInterrupt:
-        print("stopped at once by a second signal; the newest checkpoint is kept", file=sys.stderr)
-        return 130
+    except Interrupted as interrupted:
+        print(_interrupted_message(interrupted.run_dir), file=sys.stderr, flush=True)
+        return INTERRUPTED
     run_dir = result.run_dir
     resume_hint = f"python -m relara_jax.train resume={shlex.quote(run_dir)}"
     if result.stopped:

@@ -1,19 +1,28 @@
 """Ctrl-C and SIGTERM: a training subprocess that receives SIGINT finishes its chunk, writes a
 checkpoint, prints how to resume and exits 0; resumed in another subprocess, it ends
-bit-identical to the same sweep uninterrupted (test_checkpoint.shared_run's reference)."""
+bit-identical to the same sweep uninterrupted (test_checkpoint.shared_run's reference). A second
+signal during a chunk ends the process within 2 seconds, with the metrics rows written so far
+and the last checkpoint intact."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
+import jax
+import jax.numpy as jnp
 import pytest
 from test_checkpoint import MICRO, metric_rows, shared_run, state_bytes
 
 from relara_jax import checkpoint, runner
+from relara_jax.cli import compose
+from relara_jax.recorder import read_jsonl
+from relara_jax.relara import make_train
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -37,6 +46,48 @@ def test_sigterm_and_sigint_set_the_stop_flag_and_a_second_one_interrupts():
                 os.kill(os.getpid(), signum)
                 time.sleep(0.01)
     assert {s: signal.getsignal(s) for s in before} == before  # the handlers are restored
+
+
+def test_a_second_signal_waits_for_a_write_in_progress():
+    with runner.StopOnSignal(stream=open(os.devnull, "w")) as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        written = []
+        with pytest.raises(KeyboardInterrupt):
+            with stop.finished_first():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)
+                written.append("the whole row")  # reached: the write is not cut
+        assert written == ["the whole row"] and stop.interrupted
+        os.kill(os.getpid(), signal.SIGINT)  # a third signal is ignored
+        time.sleep(0.01)
+
+
+def test_the_host_waits_for_work_without_blocking_the_signal_handler():
+    """A wait inside jax that does not check for signals: fetching a result queued behind a
+    running computation. In the main thread it would hold the handler until both have run."""
+    slow = jax.jit(lambda x: jax.lax.fori_loop(0, 400, lambda i, y: jnp.tanh(y @ y), x))
+    x = jnp.full((300, 300), 0.01)
+    slow(x).block_until_ready()  # compiled
+    started = time.perf_counter()
+    slow(x).block_until_ready()
+    one_run = time.perf_counter() - started
+    with runner.StopOnSignal(stream=open(os.devnull, "w")):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        running = [slow(x) for _ in range(max(1, math.ceil(1.5 / one_run)))]  # at least 1.5 s of work
+        timer = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT))
+        started = time.perf_counter()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            runner._wait(lambda: jax.device_get(slow(x)))
+        interrupted_after = time.perf_counter() - started
+        timer.join()
+    jax.block_until_ready(running)
+    assert interrupted_after < 0.5, f"the second signal was heard after {interrupted_after:.2f} s"
+    assert runner._wait(lambda y: y + 1, 1) == 2
+    with pytest.raises(ZeroDivisionError):  # the work's own error reaches the caller
+        runner._wait(lambda: 1 / 0)
 
 
 def test_sigint_checkpoints_exits_zero_and_resumes_to_the_same_result(tmp_path, tmp_path_factory):
@@ -81,3 +132,75 @@ def test_sigint_checkpoints_exits_zero_and_resumes_to_the_same_result(tmp_path, 
         manager.close()
     assert state_bytes(final) == state_bytes(reference.state)
     assert metric_rows(run_dir) == metric_rows(reference.run_dir)
+
+
+# A chunk of 100 iterations (several seconds on the CPU), so that a signal arrives during one.
+LONG_CHUNKS = MICRO + ["chunk_steps=200", "total_steps=600", "checkpoint_every=1"]
+
+
+def test_a_second_signal_during_a_chunk_exits_within_two_seconds_and_keeps_what_was_written(tmp_path):
+    run_dir = str(tmp_path / "twice")
+    argv = LONG_CHUNKS + [f"out_dir={tmp_path}", "run_name=twice"]
+    err_path = tmp_path / "err.txt"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "relara_jax.train", *argv], stdout=subprocess.DEVNULL,
+                                stderr=err, env=cli_env(), cwd=REPO)
+    try:
+        deadline = time.time() + 400
+        while checkpoint.list_steps(run_dir) != [200]:  # the first chunk's rows and checkpoint are written
+            assert proc.poll() is None, f"training ended early: {err_path.read_text()[-2000:]}"
+            assert time.time() < deadline, "no checkpoint appeared"
+            time.sleep(0.01)
+        time.sleep(1)  # the second chunk is running
+        proc.send_signal(signal.SIGINT)  # alone, it would let the chunk finish and checkpoint it
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        second = time.perf_counter()
+        code = proc.wait(timeout=60)
+        seconds = time.perf_counter() - second
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stderr = err_path.read_text()
+    assert code == 130, stderr[-2000:]
+    assert seconds < 2, f"exited {seconds:.1f} s after the second signal"
+    assert (f"stopped at once by a second signal; the newest checkpoint, at env step 200, is kept; "
+            f"resume with: python -m relara_jax.train resume={run_dir}") in stderr
+    # The second chunk was cut: the first chunk's rows are all there, whole, and nothing after them.
+    rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    assert [(r["chunk"], r["run"]) for r in rows] == [(0, run) for run in range(4)]
+    assert checkpoint.list_steps(run_dir) == [200] and not os.path.exists(os.path.join(run_dir, runner.LOCK))
+    trainer = make_train(compose(argv))
+    manager = checkpoint.Checkpointer(run_dir, read_only=True)
+    try:
+        _, meta = manager.restore(200, checkpoint.abstract_state(trainer))  # every array matches its checksum
+    finally:
+        manager.close()
+    assert meta["chunk"] == 1 and meta["metrics_rows"] == 4
+
+
+def test_a_second_signal_during_the_compile_exits_within_two_seconds(tmp_path):
+    run_dir = tmp_path / "compiling"
+    # An empty compilation cache: the compile takes many seconds, and both signals arrive in it.
+    env = {**cli_env(), "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.Popen([sys.executable, "-m", "relara_jax.train", *MICRO, f"out_dir={tmp_path}", "run_name=compiling"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        deadline = time.time() + 300
+        while not (run_dir / "config.json").exists():
+            assert proc.poll() is None and time.time() < deadline, "the run did not start"
+            time.sleep(0.01)
+        time.sleep(1)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        second = time.perf_counter()
+        code = proc.wait(timeout=120)
+        seconds = time.perf_counter() - second
+        stderr = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130 and seconds < 2, f"exit {code} {seconds:.1f} s after the second signal: {stderr[-2000:]}"
+    assert "stopped at once by a second signal, before the first checkpoint was written" in stderr
+    assert checkpoint.list_steps(str(run_dir)) == [] and not (run_dir / runner.LOCK).exists()
