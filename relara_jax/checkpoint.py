@@ -383,6 +383,26 @@ def load_run_config(run_dir: str) -> TrainConfig:
         raise ConfigError(f"{path} does not hold a valid config: {_one_line(error)}") from None
 
 
+SUPERSEDED_CHECKPOINTS = "superseded_checkpoints"
+
+
+def supersede_checkpoints(run_dir: str, after: int) -> str | None:
+    """Moves the checkpoints newer than env step `after` to `<run_dir>/superseded_checkpoints/`
+    (a resume from an older checkpoint writes those steps again; nothing written is lost).
+    Returns that folder, or None when nothing was newer."""
+    newer = [step for step in list_steps(run_dir) if step > after]
+    if not newer:
+        return None
+    root = os.path.join(run_dir, SUPERSEDED_CHECKPOINTS)
+    os.makedirs(root, exist_ok=True)
+    for step in newer:
+        target, copy = os.path.join(root, str(step)), 1
+        while os.path.exists(target):  # one superseded before at this step
+            target, copy = os.path.join(root, f"{step}-{copy}"), copy + 1
+        os.replace(os.path.join(checkpoint_dir(run_dir), str(step)), target)
+    return root
+
+
 def select_step(run_dir: str, step: int | None = None) -> int:
     """The checkpoint step to load: `step` (env steps per run) or the newest."""
     steps = list_steps(run_dir)
@@ -456,6 +476,11 @@ class ResumePlan:
     step: int  # env steps per run of the checkpoint
     chunk: int  # chunks the checkpoint completed
     metrics_rows: int  # rows the metrics files held when it was written
+    # The older checkpoints to fall back to, newest first, if this one's arrays turn out corrupt
+    # when they are read (none when resume_step= picked it), and the newer ones already found
+    # corrupt: (step, the error's line).
+    older: tuple[int, ...] = ()
+    corrupt: tuple[tuple[int, str], ...] = ()
 
 
 def _located(config: TrainConfig, run_dir: str) -> TrainConfig:
@@ -467,8 +492,11 @@ def plan_resume(run_dir: str, overrides: Mapping[str, Any] | None = None) -> Res
     """Checks a run directory, its config, its newest checkpoint's metadata and the overrides.
 
     Refuses, with one line each: a missing or foreign directory, a missing or corrupt
-    checkpoint, another env, and any change but `SAFE_ON_RESUME`."""
+    checkpoint, another env, and any change but `SAFE_ON_RESUME`. `resume_step=<env steps>`
+    among the overrides picks a kept checkpoint; without it, a newest checkpoint whose metadata
+    cannot be read is passed over for the newest one that can."""
     overrides = dict(overrides or {})
+    asked_step = overrides.pop("resume_step", None)
     stored = load_run_config(run_dir)
     if "env" in overrides or "env.name" in overrides:
         asked = overrides.get("env", overrides.get("env.name"))
@@ -480,10 +508,20 @@ def plan_resume(run_dir: str, overrides: Mapping[str, Any] | None = None) -> Res
     for key in LOCATION_KEYS:
         if key in overrides:
             raise ConfigError(f"{key} cannot be set on resume: the run directory is the one given by resume=")
-    step = select_step(run_dir)
+    candidates = _resume_candidates(run_dir, asked_step)
+    corrupt = []
     manager = Checkpointer(run_dir, read_only=True)
     try:
-        meta = manager.meta(step)
+        for step in candidates:
+            try:
+                meta = manager.meta(step)
+                break
+            except ConfigError as error:
+                if asked_step is not None:
+                    raise
+                corrupt.append((step, str(error)))
+        else:
+            raise ConfigError(corrupt[0][1] + (f"; no older checkpoint of {run_dir} can be read either" if len(corrupt) > 1 else ""))
     finally:
         manager.close()
     try:
@@ -529,4 +567,23 @@ def plan_resume(run_dir: str, overrides: Mapping[str, Any] | None = None) -> Res
         raise ConfigError(f"run directory {run_dir} is not writable: {error.strerror or error}") from None
     changes = {k: v for k, v in config_changes(_located(stored, run_dir), new).items() if k not in LOCATION_KEYS}
     return ResumePlan(run_dir=run_dir, config=new, changes=changes, step=step, chunk=chunk,
-                      metrics_rows=int(meta.get("metrics_rows", 0)))
+                      metrics_rows=int(meta.get("metrics_rows", 0)),
+                      older=tuple(candidates[candidates.index(step) + 1:]), corrupt=tuple(corrupt))
+
+
+def _resume_candidates(run_dir: str, asked: Any) -> list[int]:
+    """The checkpoints a resume may start from, newest first: all kept ones, or the one asked for."""
+    steps = list_steps(run_dir)
+    if not steps:
+        raise ConfigError(
+            f"{run_dir} has no checkpoint ({CHECKPOINT_DIR}/ is empty or missing): the run stopped before its first one, "
+            "so it cannot be resumed; run its command again with overwrite=true to start it again in place"
+        )
+    if asked is None:
+        return steps[::-1]
+    if isinstance(asked, float) and asked.is_integer():
+        asked = int(asked)
+    if isinstance(asked, bool) or asked not in steps:
+        raise ConfigError(f"resume_step={asked}: {run_dir} keeps no checkpoint there; kept checkpoints (env steps): "
+                          f"{', '.join(map(str, steps))}")
+    return [asked]

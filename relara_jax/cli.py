@@ -8,6 +8,7 @@ YAML scalars or flow lists (`true`, `2e6`, `[0,1]`), keys may be dotted.
 from __future__ import annotations
 
 import os
+import shlex
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -140,11 +141,44 @@ def split_resume(argv: Sequence[str]) -> tuple[str | None, list[str]]:
         raise ConfigError("resume= is given twice")
     rest = [a for a in argv if not a.startswith("resume=")]
     if not found:
+        if any(a.startswith("resume_step=") for a in rest):
+            raise ConfigError("resume_step= picks the checkpoint a resume starts from: give resume=<run_dir> with it")
         return None, rest
     run_dir = found[0].partition("=")[2].strip()
     if not run_dir:
         raise ConfigError("resume= needs a run directory: resume=runs/<env>-<date>-<time>")
     return run_dir, rest
+
+
+def split_overwrite(argv: Sequence[str]) -> tuple[bool, list[str]]:
+    """Takes `overwrite=true|false` out of the arguments; returns (its value, the others)."""
+    found = [a for a in argv if a.startswith("overwrite=")]
+    if len(found) > 1:
+        raise ConfigError("overwrite= is given twice")
+    rest = [a for a in argv if not a.startswith("overwrite=")]
+    if not found:
+        return False, rest
+    value = parse_value(found[0].partition("=")[2])
+    if not isinstance(value, bool):
+        raise ConfigError(f"overwrite must be true or false, got {found[0].partition('=')[2]!r}")
+    return value, rest
+
+
+def python_command(module: str) -> str:
+    """`python -m <module>` as it runs from the shell the user is in: `python` when that is this
+    interpreter, else this interpreter's path, relative to the working directory when it lies
+    below it (`.venv/bin/python` when `make` runs the command)."""
+    import shutil
+
+    executable = os.path.abspath(sys.executable)
+    on_path = shutil.which("python")
+    if on_path is not None and os.path.abspath(on_path) == executable:
+        return f"python -m {module}"
+    relative = os.path.relpath(executable)
+    path = executable if relative.startswith(os.pardir) else relative
+    if os.sep not in path:
+        path = os.path.join(os.curdir, path)
+    return f"{shlex.quote(path)} -m {module}"
 
 
 def run_cli(main, argv: Sequence[str] | None = None, usage=None) -> int:

@@ -28,6 +28,7 @@ import datetime as _dt
 import json
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -73,15 +74,38 @@ def default_run_name(config: TrainConfig) -> str:
     return f"{config.env}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
-def plan_run_dir(config: TrainConfig) -> str:
-    """The new run's directory, refused if it already holds a run; nothing is created."""
+RUN_FILES = ("config.json", "metrics.jsonl", "metrics.csv", "metrics.superseded.jsonl", "resume_log.jsonl",
+             "tensorboard", "checkpoints")  # what a run writes into its directory
+SUPERSEDED_RUNS = "superseded"  # overwrite=true moves an earlier run's files here
+
+
+def plan_run_dir(config: TrainConfig, overwrite: bool = False) -> str:
+    """The new run's directory, refused if it already holds a run; nothing is created. With
+    `overwrite`, a run there that has no checkpoint (so no resume can continue it) is accepted:
+    `supersede_run` moves its files aside once the directory's lock is taken."""
+    from relara_jax.checkpoint import list_steps
+    from relara_jax.cli import python_command
+
     # str(): Hydra reads run_name=nan or run_name=2024 as numbers
     run_dir = os.path.join(str(config.out_dir), str(config.run_name) if config.run_name is not None else default_run_name(config))
     if os.path.exists(os.path.join(run_dir, "metrics.jsonl")) or os.path.isdir(os.path.join(run_dir, "checkpoints")):
-        raise ConfigError(
-            f"run directory {run_dir} already holds a run; pick another run_name or out_dir, "
-            f"or continue it with: python -m relara_jax.train resume={run_dir}"
-        )
+        holder = lock_holder(run_dir)
+        if holder is not None:
+            raise ConfigError(f"run directory {run_dir} is in use by process {holder}; pick another run_name or out_dir")
+        steps = list_steps(run_dir)
+        if steps:
+            restarts = "; overwrite=true restarts only a run that has no checkpoint" if overwrite else ""
+            raise ConfigError(
+                f"run directory {run_dir} already holds a run, checkpointed up to env step {steps[-1]}; continue it with: "
+                f"{python_command('relara_jax.train')} resume={shlex.quote(run_dir)}, or pick another run_name or "
+                f"out_dir{restarts}"
+            )
+        if not overwrite:
+            raise ConfigError(
+                f"run directory {run_dir} holds a run that stopped before its first checkpoint, so it cannot be resumed; "
+                f"add overwrite=true to start it again there (its files move to {os.path.join(run_dir, SUPERSEDED_RUNS)}/), "
+                "or pick another run_name or out_dir"
+            )
     # The directory is made later, once every check has passed; whether it can be made is
     # checked now, before anything is built: the nearest existing parent must be a writable directory.
     parent = os.path.abspath(run_dir)
@@ -110,6 +134,26 @@ def create_run_dir(run_dir: str) -> str:
 LOCK = ".lock"  # holds the process id of the run that writes the directory
 
 
+def supersede_run(run_dir: str) -> str | None:
+    """overwrite=true: moves the files of the run in `run_dir` (one without a checkpoint: see
+    `plan_run_dir`) to `run_dir/superseded/<date>-<time>/`. Returns that folder, or None."""
+    from relara_jax.checkpoint import list_steps
+
+    present = [name for name in RUN_FILES if os.path.lexists(os.path.join(run_dir, name))]
+    if not present:
+        return None
+    if list_steps(run_dir):  # written since plan_run_dir looked
+        raise ConfigError(f"run directory {run_dir} holds a checkpoint now; overwrite=true restarts only a run without one")
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    target, copy = os.path.join(run_dir, SUPERSEDED_RUNS, stamp), 1
+    while os.path.exists(target):
+        target, copy = os.path.join(run_dir, SUPERSEDED_RUNS, f"{stamp}-{copy}"), copy + 1
+    os.makedirs(target)
+    for name in present:
+        os.replace(os.path.join(run_dir, name), os.path.join(target, name))
+    return target
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -118,6 +162,16 @@ def _alive(pid: int) -> bool:
     except PermissionError:  # another user's process
         return True
     return True
+
+
+def lock_holder(run_dir: str) -> int | None:
+    """The process id of another live process that holds `run_dir`'s lock, else None."""
+    try:
+        with open(os.path.join(run_dir, LOCK)) as f:
+            pid = int(f.read().strip() or 0)
+    except (OSError, ValueError):
+        return None
+    return pid if pid > 0 and pid != os.getpid() and _alive(pid) else None
 
 
 def acquire_lock(run_dir: str) -> None:
@@ -130,13 +184,14 @@ def acquire_lock(run_dir: str) -> None:
         except FileExistsError:
             try:
                 with open(path) as f:
-                    pid = int(f.read().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid == os.getpid():
+                    mine = f.read().strip() == str(os.getpid())
+            except OSError:
+                mine = False
+            if mine:
                 return
-            if pid > 0 and _alive(pid):
-                raise ConfigError(f"run directory {run_dir} is in use by process {pid}; "
+            holder = lock_holder(run_dir)
+            if holder is not None:
+                raise ConfigError(f"run directory {run_dir} is in use by process {holder}; "
                                   "wait for it to end or stop it, then try again") from None
             try:  # the process that held it has ended
                 os.remove(path)
@@ -336,19 +391,21 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
           should_stop: Callable[[], bool] | None = None, run_dir: str | None = None,
           checkpointer=None, metrics_purge_step: int | None = None,
           debug_nan_at_chunk: int | None = None, compiled=None,
-          compile_seconds: float | None = None) -> RunResult:
+          compile_seconds: float | None = None, overwrite: bool = False) -> RunResult:
     """Trains every run of the config's grid; returns the final state and the metric rows.
 
     With `write`, the run directory gets the config, the metrics files and checkpoints
     (`checkpointer`, else a new `checkpoint.Checkpointer`). `resume` passes the restored
     `state`, its `start_chunk`, the run directory and its checkpointer. `compiled` is the
     chunk already compiled by `lower_chunk(trainer).compile()` (the experiments compile
-    several programs ahead in threads), with the `compile_seconds` it took."""
+    several programs ahead in threads), with the `compile_seconds` it took. `overwrite` starts
+    a new run again in a directory whose run has no checkpoint (see `plan_run_dir`)."""
     from relara_jax.checkpoint import Checkpointer
 
     new_dir = write and run_dir is None and start_chunk == 0
     if write and run_dir is None:
-        run_dir = plan_run_dir(config) if start_chunk == 0 else os.path.join(str(config.out_dir), str(config.run_name))
+        run_dir = (plan_run_dir(config, overwrite) if start_chunk == 0
+                   else os.path.join(str(config.out_dir), str(config.run_name)))
     if not write:
         run_dir = None
     trainer = trainer or make_train(config)
@@ -361,6 +418,10 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
         acquire_lock(run_dir)
     recorder = progress = None
     try:
+        if new_dir and overwrite:
+            superseded = supersede_run(run_dir)
+            if superseded is not None:
+                print(f"overwrite=true: the earlier run's files in {run_dir} moved to {superseded}", flush=True)
         if write and start_chunk == 0 and checkpointer is None:
             write_config(run_dir, config)
         if state is None:
@@ -473,21 +534,25 @@ def resume(plan, *, trainer: Trainer | None = None, **kwargs) -> RunResult:
 
 
 def _resume_locked(plan, config, run_dir, trainer, **kwargs) -> RunResult:
-    from relara_jax.checkpoint import Checkpointer, abstract_state
+    from relara_jax.checkpoint import Checkpointer, abstract_state, supersede_checkpoints
 
     trainer = trainer or make_train(config)
     mesh = run_mesh(config.num_runs)
+    state, meta, corrupt = _restore_newest_valid(plan, abstract_state(trainer, mesh))
+    step, chunk = int(meta["env_steps"]), int(meta["chunk"])
+    moved = supersede_checkpoints(run_dir, after=step)  # a resume from an older checkpoint writes them again
+    if corrupt:
+        newer = f" (and {len(corrupt) - 1} newer)" if len(corrupt) > 1 else ""
+        print(f"{corrupt[0][1]}{newer}; resuming from the newest valid checkpoint instead, at env step {step}; "
+              f"the newer checkpoints are kept in {moved}", file=sys.stderr, flush=True)
+    elif moved:
+        print(f"resuming from env step {step}; the newer checkpoints are kept in {moved}", file=sys.stderr, flush=True)
     checkpointer = Checkpointer(run_dir, config.keep_checkpoints)
-    try:
-        state, _ = checkpointer.restore(plan.step, abstract_state(trainer, mesh))
-    except BaseException:
-        checkpointer.close()
-        raise
-    cut = truncate_metrics(run_dir, plan.metrics_rows)
+    cut = truncate_metrics(run_dir, int(meta.get("metrics_rows", 0)))
     event = {
         "time": _dt.datetime.now().isoformat(timespec="seconds"),
-        "from_chunk": plan.chunk,
-        "from_env_steps": plan.step,
+        "from_chunk": chunk,
+        "from_env_steps": step,
         "total_steps": config.total_steps,
         "changes": plan.changes,
         "superseded_metric_rows": cut,
@@ -495,8 +560,28 @@ def _resume_locked(plan, config, run_dir, trainer, **kwargs) -> RunResult:
     with open(os.path.join(run_dir, "resume_log.jsonl"), "a") as f:
         f.write(json.dumps(event) + "\n")
     write_config(run_dir, config)
-    return train(config, write=True, state=state, start_chunk=plan.chunk, trainer=trainer, run_dir=run_dir,
-                 checkpointer=checkpointer, metrics_purge_step=plan.step + 1, **kwargs)
+    return train(config, write=True, state=state, start_chunk=chunk, trainer=trainer, run_dir=run_dir,
+                 checkpointer=checkpointer, metrics_purge_step=step + 1, **kwargs)
+
+
+def _restore_newest_valid(plan, abstract) -> tuple[TrainState, dict, list[tuple[int, str]]]:
+    """The state of the plan's checkpoint or, when its arrays are corrupt, of the newest older
+    one that restores (`plan.older`); also its metadata and every corrupt (step, error line)."""
+    from relara_jax.checkpoint import Checkpointer
+
+    corrupt = list(plan.corrupt)
+    reader = Checkpointer(plan.run_dir, read_only=True)
+    try:
+        for step in (plan.step, *plan.older):
+            try:
+                state, meta = reader.restore(step, abstract)
+                return state, meta, corrupt
+            except ConfigError as error:
+                corrupt.append((step, str(error)))
+    finally:
+        reader.close()
+    tried = len(corrupt) - len(plan.corrupt)
+    raise ConfigError(corrupt[0][1] + (f"; no older checkpoint of {plan.run_dir} restores either" if tried > 1 else ""))
 
 
 class StopOnSignal:

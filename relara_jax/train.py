@@ -1,5 +1,5 @@
-"""`python -m relara_jax.train env=ant_far [preset=paper] [seed=[0,1]] [beta=[0.1,0.2]] [key=value ...]`
-`python -m relara_jax.train resume=<run_dir> [total_steps=...]`
+"""`python -m relara_jax.train env=ant_far [preset=paper] [seed=[0,1]] [beta=[0.1,0.2]] [key=value ...] [overwrite=true]`
+`python -m relara_jax.train resume=<run_dir> [resume_step=<env steps>] [total_steps=...]`
 
 Trains the seed × β grid as one vmapped, compiled program and writes a run directory
 (`runs/<env>-<date>-<time>/` by default) with the resolved config, `metrics.jsonl`,
@@ -13,7 +13,12 @@ every `checkpoint_every` chunks and at the end; the newest `keep_checkpoints` ar
 - `resume=<run_dir>` continues from the newest checkpoint with the stored config; on CPU the
   result is bit-identical to the run uninterrupted. Only `total_steps` (to extend a run),
   `checkpoint_every`, `keep_checkpoints`, `progress` and `tensorboard` may change; the
-  changes go to `resume_log.jsonl`.
+  changes go to `resume_log.jsonl`. A corrupt newest checkpoint is passed over for the newest
+  valid one, with one line that says so; `resume_step=<env steps>` picks a kept checkpoint.
+  The checkpoints newer than the one resumed from move to `<run_dir>/superseded_checkpoints/`.
+- A run directory that holds a run is refused; `overwrite=true` starts the run again there
+  when it has no checkpoint (a run stopped before its first one), moving its files to
+  `<run_dir>/superseded/<date>-<time>/`.
 - Exit codes: 0 done or stopped cleanly, 2 bad input (one line, before anything compiles),
   3 a loss or parameter became non-finite (the last checkpoint and the metrics stay as they
   were), 130 stopped by a second signal.
@@ -30,11 +35,14 @@ from relara_jax.cli import (
     compose,
     exit_cli,
     parse_key_values,
+    python_command,
     run_cli,
     setup_compilation_cache,
+    split_overwrite,
     split_resume,
     train_usage,
 )
+from relara_jax.config import ConfigError
 
 DEBUG_NAN_ENV = "RELARA_JAX_DEBUG_NAN_AT_CHUNK"  # test hook: see relara_jax.runner
 
@@ -48,22 +56,33 @@ def _number(value) -> str:
     return "n/a" if value is None or value != value else f"{value:.4g}"
 
 
-def _interrupted_message(run_dir: str | None) -> str:
-    """What a second signal leaves: the newest checkpoint and how to resume from it, or none."""
+def _interrupted_message(run_dir: str | None, argv: list[str]) -> str:
+    """What a second signal leaves: the newest checkpoint and how to resume from it, or, when
+    none was written, how to start the run again in place (`argv`: the command's arguments)."""
     from relara_jax.checkpoint import list_steps
 
     steps = list_steps(run_dir) if run_dir is not None else []
+    if run_dir is None:
+        return "stopped at once by a second signal"
     if not steps:
-        return "stopped at once by a second signal, before the first checkpoint was written"
+        where = os.path.normpath(run_dir)
+        again = [a for a in argv if not a.startswith(("out_dir=", "run_name=", "overwrite="))]
+        again += [f"out_dir={os.path.dirname(where) or '.'}", f"run_name={os.path.basename(where)}", "overwrite=true"]
+        return ("stopped at once by a second signal, before the first checkpoint was written, so the run cannot be "
+                f"resumed; start it again in place with: {python_command('relara_jax.train')} "
+                + " ".join(shlex.quote(a) for a in again))
     return (f"stopped at once by a second signal; the newest checkpoint, at env step {steps[-1]}, is kept; "
-            f"resume with: python -m relara_jax.train resume={shlex.quote(run_dir)}")
+            f"resume with: {python_command('relara_jax.train')} resume={shlex.quote(run_dir)}")
 
 
 def main(argv: list[str]) -> int:
-    resume_dir, rest = split_resume(argv)
+    overwrite, overrides = split_overwrite(argv)
+    resume_dir, rest = split_resume(overrides)
     plan = None
     if resume_dir is None:
-        config = compose(argv)  # validated before anything is traced
+        config = compose(overrides)  # validated before anything is traced
+    elif overwrite:
+        raise ConfigError("overwrite=true starts a run again from its beginning; resume= continues one: drop one of them")
     else:
         from relara_jax.checkpoint import plan_resume
 
@@ -89,15 +108,15 @@ def main(argv: list[str]) -> int:
     try:
         with StopOnSignal() as stop:
             kwargs = dict(should_stop=stop, debug_nan_at_chunk=_debug_nan_at_chunk())
-            result = resume(plan, **kwargs) if plan is not None else train(config, **kwargs)
+            result = resume(plan, **kwargs) if plan is not None else train(config, overwrite=overwrite, **kwargs)
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
     except Interrupted as interrupted:
-        print(_interrupted_message(interrupted.run_dir), file=sys.stderr, flush=True)
+        print(_interrupted_message(interrupted.run_dir, argv), file=sys.stderr, flush=True)
         return INTERRUPTED
     run_dir = result.run_dir
-    resume_hint = f"python -m relara_jax.train resume={shlex.quote(run_dir)}"
+    resume_hint = f"{python_command('relara_jax.train')} resume={shlex.quote(run_dir)}"
     if result.stopped:
         print(f"stopped after {result.chunks_done} of {config.num_chunks} chunks; checkpoint at env step "
               f"{result.checkpoint_step} in {os.path.join(run_dir, 'checkpoints')}")
@@ -112,13 +131,13 @@ def main(argv: list[str]) -> int:
         print(f"  run {row['run']} seed={row['seed']} {config.row_key}={row[config.row_key]}{variant}: return {ret} success {success}"
               + (" (no episode ended in the last chunk)" if ret == "n/a" else ""))
     print(f"run directory: {run_dir}")
-    print(f"evaluate with: python -m relara_jax.evaluate run={shlex.quote(run_dir)}", flush=True)
+    print(f"evaluate with: {python_command('relara_jax.evaluate')} run={shlex.quote(run_dir)}", flush=True)
     return 0
 
 
 def usage(argv: list[str]) -> str:
     """`--help`: with `resume=`, the other arguments are the changes to a stored config, not overrides."""
-    run_dir, rest = split_resume(argv)
+    run_dir, rest = split_resume(split_overwrite(argv)[1])
     return train_usage(__doc__, [] if run_dir else rest)
 
 

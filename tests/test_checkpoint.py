@@ -213,6 +213,7 @@ def test_bad_paths_fail_with_one_line_before_compiling(work, reference, monkeypa
     fails(MICRO + [f"out_dir={blocker}/runs"], "is not writable")
     fails(MICRO + [f"out_dir={os.path.dirname(reference.run_dir)}", "run_name=reference"], "already holds a run")
     fails(["resume=" + str(work / "missing")], "does not exist")
+    fails(["resume_step=20"], "give resume=<run_dir> with it")
     fails(["resume=" + str(blocker)], "is not a directory")
     empty = work / "no_checkpoint"
     empty.mkdir()
@@ -232,11 +233,8 @@ def test_checksums_see_a_single_flipped_bit():
     assert a[0] != b[0] and a[1] != b[1] and a[0] == c[0] and a[1] != c[1]
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip", "meta", "checksum"])
-def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patched, damage, capsys):
-    run_dir = os.path.join(str(work), f"corrupt_{damage}")
-    shutil.copytree(reference.run_dir, run_dir)
-    step_dir = os.path.join(run_dir, "checkpoints", "60")
+def damage_checkpoint(step_dir, damage):
+    """Damages the checkpoint in `step_dir` as a failing disk or a killed copy would."""
     data = sorted(
         (os.path.join(root, f) for root, _, files in os.walk(os.path.join(step_dir, "state")) for f in files
          if os.sep + "d" + os.sep in os.path.join(root, f)),
@@ -260,13 +258,112 @@ def test_corrupt_checkpoint_is_refused_and_nothing_is_lost(work, reference, patc
         meta["checksums"]["runs/policy_agent/actor_params/params/mean/kernel"][1] ^= 1
         with open(os.path.join(step_dir, "meta", "metadata"), "w") as f:
             json.dump(meta, f)
-    before = tree_hash(run_dir)
-    assert run_cli(train_cli.main, [f"resume={run_dir}", "total_steps=80"]) == 2
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "meta", "checksum"])
+def test_a_corrupt_newest_checkpoint_is_passed_over_for_the_newest_valid_one(work, reference, patched, damage, capsys):
+    run_dir = os.path.join(str(work), f"corrupt_{damage}")
+    shutil.copytree(reference.run_dir, run_dir)
+    step_dir = os.path.join(run_dir, "checkpoints", "60")
+    damage_checkpoint(step_dir, damage)
+    damaged = tree_hash(step_dir)
+    assert run_cli(train_cli.main, [f"resume={run_dir}", "total_steps=80"]) == 0
     err = capsys.readouterr().err
-    assert "checkpoint" in err and "corrupt" in err and err.count("\n") == 1, err
+    assert err.count("\n") == 1 and f"checkpoint {step_dir} is corrupt" in err, err
+    assert "; resuming from the newest valid checkpoint instead, at env step 40; the newer checkpoints are kept in " in err
     if damage == "checksum":
         assert "array runs/policy_agent/actor_params/params/mean/kernel does not match its checksum" in err
-    assert tree_hash(run_dir) == before  # no metrics cut, no config or log written
+    superseded = os.path.join(run_dir, checkpoint.SUPERSEDED_CHECKPOINTS)
+    assert os.listdir(superseded) == ["60"] and tree_hash(os.path.join(superseded, "60")) == damaged  # kept as it was
+    assert checkpoint.list_steps(run_dir) == [40, 60, 80]
+    # Chunks 5 and 6 trained again from the checkpoint at 40, to the same rows as the first time.
+    assert metric_rows(run_dir)[:24] == metric_rows(reference.run_dir) and len(metric_rows(run_dir)) == 32
+    assert len(read_jsonl(os.path.join(run_dir, "metrics.superseded.jsonl"))) == 8
+
+
+def test_resume_is_refused_when_no_checkpoint_restores_or_the_one_picked_is_corrupt(work, reference, patched, capsys):
+    run_dir = os.path.join(str(work), "all_corrupt")
+    shutil.copytree(reference.run_dir, run_dir)
+    damage_checkpoint(os.path.join(run_dir, "checkpoints", "60"), "meta")  # passed over before anything is built
+    for step in (20, 40):
+        damage_checkpoint(os.path.join(run_dir, "checkpoints", str(step)), "checksum")  # found when restored
+    before = tree_hash(run_dir)
+    for argv, needle in [
+        ([f"resume={run_dir}"], f"no older checkpoint of {run_dir} restores either"),
+        ([f"resume={run_dir}", "resume_step=40"], f"checkpoint {os.path.join(run_dir, 'checkpoints', '40')} is corrupt"),
+    ]:
+        assert run_cli(train_cli.main, argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1 and err.startswith("error: "), err
+        assert tree_hash(run_dir) == before  # no metrics cut, no checkpoint moved, no config or log written
+
+
+def test_resume_step_picks_a_kept_checkpoint(work, reference, trainer, patched, capsys):
+    run_dir = os.path.join(str(work), "from_20")
+    shutil.copytree(reference.run_dir, run_dir)
+    before = tree_hash(run_dir)
+    assert run_cli(train_cli.main, [f"resume={run_dir}", "resume_step=30"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: resume_step=30: {run_dir} keeps no checkpoint there; kept checkpoints (env steps): 20, 40, 60\n"
+    assert tree_hash(run_dir) == before
+    kept = {step: tree_hash(os.path.join(run_dir, "checkpoints", str(step))) for step in (40, 60)}
+    assert run_cli(train_cli.main, [f"resume={run_dir}", "resume_step=2e1"]) == 0
+    out, err = capsys.readouterr()
+    assert f"resuming {run_dir} from env step 20" in out
+    superseded = os.path.join(run_dir, checkpoint.SUPERSEDED_CHECKPOINTS)
+    assert err == f"resuming from env step 20; the newer checkpoints are kept in {superseded}\n"
+    assert {step: tree_hash(os.path.join(superseded, str(step))) for step in (40, 60)} == kept
+    manager = checkpoint.Checkpointer(run_dir, read_only=True)
+    try:
+        final, _ = manager.restore(60, checkpoint.abstract_state(trainer))
+    finally:
+        manager.close()
+    assert state_bytes(final) == state_bytes(reference.state)  # the same run, trained again from env step 20
+    assert metric_rows(run_dir) == metric_rows(reference.run_dir)
+    (event,) = read_jsonl(os.path.join(run_dir, "resume_log.jsonl"))
+    assert event["from_env_steps"] == 20 and event["superseded_metric_rows"] == 16
+
+
+def test_a_run_without_a_checkpoint_starts_again_in_place_with_overwrite(work, reference, trainer, patched, capsys):
+    def crash_after_second_chunk(index, state, rows):
+        if index == 1:
+            raise Crash
+
+    with pytest.raises(Crash):  # the first checkpoint would come after chunk 5
+        runner.train(micro(work, "restarted", "checkpoint_every=5"), trainer=trainer, on_chunk=crash_after_second_chunk)
+    run_dir = os.path.join(str(work), "restarted")
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        first_try = f.read()
+    assert checkpoint.list_steps(run_dir) == [] and first_try.count("\n") == 8
+    before = tree_hash(run_dir)
+    argv = MICRO + [f"out_dir={work}", "run_name=restarted", "checkpoint_every=2"]
+    for args, needle in [
+        (argv, f"run directory {run_dir} holds a run that stopped before its first checkpoint, so it cannot be "
+               "resumed; add overwrite=true to start it again there"),
+        ([f"resume={run_dir}"], "the run stopped before its first one, so it cannot be resumed; run its command again "
+                                "with overwrite=true"),
+        (argv + ["overwrite=maybe"], "overwrite must be true or false, got 'maybe'"),
+        ([f"resume={run_dir}", "overwrite=true"], "drop one of them"),
+    ]:
+        assert run_cli(train_cli.main, args) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, err
+        assert tree_hash(run_dir) == before
+
+    assert run_cli(train_cli.main, argv + ["overwrite=true"]) == 0
+    (earlier,) = os.listdir(os.path.join(run_dir, runner.SUPERSEDED_RUNS))
+    earlier = os.path.join(run_dir, runner.SUPERSEDED_RUNS, earlier)
+    assert f"overwrite=true: the earlier run's files in {run_dir} moved to {earlier}" in capsys.readouterr().out
+    with open(os.path.join(earlier, "metrics.jsonl")) as f:
+        assert f.read() == first_try  # kept, not lost
+    assert metric_rows(run_dir) == metric_rows(reference.run_dir) and checkpoint.list_steps(run_dir) == [20, 40, 60]
+
+    before = tree_hash(run_dir)  # now it has checkpoints: overwrite=true refuses, and says how to continue
+    assert run_cli(train_cli.main, argv + ["total_steps=80", "overwrite=true"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpointed up to env step 60; continue it with: " in err and err.count("\n") == 1
+    assert err.rstrip().endswith("overwrite=true restarts only a run that has no checkpoint")
+    assert tree_hash(run_dir) == before
 
 
 class _NeverDone:

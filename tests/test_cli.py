@@ -199,3 +199,18 @@ def test_cli_smoke_run_of_each_baseline(tmp_path, algo):
     losses = [k for k in rows[-1] if k.endswith("loss")]
     assert losses and all(r[k] == r[k] for r in rows for k in losses)  # present and not NaN
     assert os.path.isdir(tmp_path / "smoke" / "checkpoints")
+
+
+def test_printed_commands_name_the_python_that_runs_them(tmp_path, monkeypatch):
+    from relara_jax import cli
+
+    venv_python = tmp_path / ".venv" / "bin" / "python"
+    monkeypatch.setattr(sys, "executable", str(venv_python))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("shutil.which", lambda name: str(venv_python))  # an activated venv
+    assert cli.python_command("relara_jax.train") == "python -m relara_jax.train"
+    monkeypatch.setattr("shutil.which", lambda name: "/usr/bin/python")  # make runs .venv/bin/python
+    assert cli.python_command("relara_jax.train") == ".venv/bin/python -m relara_jax.train"
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")  # from outside the folder that holds it: the whole path
+    assert cli.python_command("relara_jax.evaluate") == f"{venv_python} -m relara_jax.evaluate"

@@ -34,6 +34,12 @@ def cli_env():
             "JAX_COMPILATION_CACHE_DIR": os.path.join(REPO, ".jax_cache")}
 
 
+def printed_command(text: str, prefix: str) -> str:
+    """The command a line of `text` gives after `prefix` (run as printed, from the shell, by the tests)."""
+    (line,) = [line for line in text.splitlines() if prefix in line]
+    return line.split(prefix, 1)[1].strip()
+
+
 def test_sigterm_and_sigint_set_the_stop_flag_and_a_second_one_interrupts():
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -114,14 +120,14 @@ def test_sigint_checkpoints_exits_zero_and_resumes_to_the_same_result(tmp_path, 
     out.seek(0)
     err.seek(0)
     stdout, stderr = out.read(), err.read()
-    assert f"resume with: python -m relara_jax.train resume={run_dir}" in stdout, stdout + stderr
+    hint = printed_command(stdout, "resume with: ")
+    assert hint.endswith(f" -m relara_jax.train resume={run_dir}"), stdout + stderr
     assert "SIGINT received: finishing the current chunk" in stderr
     steps = checkpoint.list_steps(run_dir)
     assert len(steps) == 1 and 10 <= steps[0] < 60  # stopped early, at a chunk's end, with a checkpoint
     assert len(metric_rows(run_dir)) == steps[0] // 10 * 4
 
-    resumed = subprocess.run([sys.executable, "-m", "relara_jax.train", f"resume={run_dir}"], capture_output=True,
-                             text=True, env=cli_env(), cwd=REPO, timeout=600)
+    resumed = subprocess.run(hint, shell=True, capture_output=True, text=True, env=cli_env(), cwd=REPO, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert f"resuming {run_dir} from env step {steps[0]}" in resumed.stdout
 
@@ -164,8 +170,8 @@ def test_a_second_signal_during_a_chunk_exits_within_two_seconds_and_keeps_what_
     stderr = err_path.read_text()
     assert code == 130, stderr[-2000:]
     assert seconds < 2, f"exited {seconds:.1f} s after the second signal"
-    assert (f"stopped at once by a second signal; the newest checkpoint, at env step 200, is kept; "
-            f"resume with: python -m relara_jax.train resume={run_dir}") in stderr
+    assert "stopped at once by a second signal; the newest checkpoint, at env step 200, is kept; resume with: " in stderr
+    assert printed_command(stderr, "resume with: ").endswith(f" -m relara_jax.train resume={run_dir}")
     # The second chunk was cut: the first chunk's rows are all there, whole, and nothing after them.
     rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
     assert [(r["chunk"], r["run"]) for r in rows] == [(0, run) for run in range(4)]
@@ -202,5 +208,13 @@ def test_a_second_signal_during_the_compile_exits_within_two_seconds(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert code == 130 and seconds < 2, f"exit {code} {seconds:.1f} s after the second signal: {stderr[-2000:]}"
-    assert "stopped at once by a second signal, before the first checkpoint was written" in stderr
+    assert "stopped at once by a second signal, before the first checkpoint was written, so the run cannot be resumed" in stderr
     assert checkpoint.list_steps(str(run_dir)) == [] and not (run_dir / runner.LOCK).exists()
+    # The command it prints starts the run again in place, as printed, and keeps what the first try wrote.
+    again = printed_command(stderr, "start it again in place with: ")
+    assert again.endswith("overwrite=true")
+    restarted = subprocess.run(again, shell=True, capture_output=True, text=True, env=cli_env(), cwd=REPO, timeout=600)
+    assert restarted.returncode == 0, restarted.stderr[-2000:]
+    (earlier,) = os.listdir(run_dir / runner.SUPERSEDED_RUNS)
+    assert os.path.exists(run_dir / runner.SUPERSEDED_RUNS / earlier / "config.json")
+    assert checkpoint.list_steps(str(run_dir)) == [60] and len(read_jsonl(str(run_dir / "metrics.jsonl"))) == 24
