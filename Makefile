@@ -37,8 +37,9 @@ lint: $(STAMP)
 
 # Offscreen rendering (`evaluate render=true`, tests/test_render.py) uses MuJoCo's OSMesa backend on
 # CPU and EGL on GPU (the driver brings its EGL vendor library; libegl1 is the dispatcher).
-# Missing libraries are installed with apt-get where apt exists; elsewhere (no apt, or no root
-# and no sudo) this only reports, and it never fails the build.
+# Missing libraries are installed with apt-get where apt exists, and the command says which and
+# why before it does; elsewhere (no apt, or no root and no sudo) this only reports, and it never
+# fails the build. Nothing else is installed with apt.
 RENDER_LIBS := libOSMesa.so:libosmesa6 libEGL.so.1:libegl1
 render-deps:
 	@missing=""; libs="$$( { ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null; } )"; \
@@ -48,10 +49,10 @@ render-deps:
 	if [ -z "$$missing" ]; then :; \
 	elif command -v apt-get >/dev/null 2>&1; then \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo "sudo -n" ); \
-	  echo "installing$$missing (offscreen rendering)"; \
+	  echo "make: installing$$missing with apt-get: MuJoCo's offscreen rendering needs them (evaluate render=true, tests/test_render.py)"; \
 	  { $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; } \
 	    || echo "warning: could not install$$missing; rendering (tests/test_render.py) may fail"; \
-	else echo "note: missing$$missing and no apt-get here: install them for offscreen rendering"; fi
+	else echo "make: note: missing$$missing and no apt-get here: install them for offscreen rendering (evaluate render=true, tests/test_render.py)"; fi
 
 clean-venv:
 	rm -rf $(VENV)

@@ -41,5 +41,21 @@ def _import_mjx_quietly() -> None:
             print("\n".join(kept))
 
 
+def _filter_known_warnings() -> None:
+    """Warnings of the libraries underneath that say nothing about a run of this package: Brax's
+    notice that its own physics pipelines are unmaintained (the tasks run on MJX), JAXopt's that it
+    is unmaintained (Brax imports it; nothing here calls it), and the deprecation and future
+    warnings that Hydra and OmegaConf raise from their own modules. Each filter names the message
+    or the module that raises it, so any other warning still shows."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r"Brax System, piplines and environments are not actively being maintained",
+                            category=UserWarning, module=r"brax(\.|$)")
+    warnings.filterwarnings("ignore", message=r"JAXopt is no longer maintained", category=DeprecationWarning)
+    for category in (DeprecationWarning, FutureWarning):
+        warnings.filterwarnings("ignore", category=category, module=r"(hydra|omegaconf)(\.|$)")
+
+
+_filter_known_warnings()
 _choose_gl_backend()
 _import_mjx_quietly()
