@@ -162,7 +162,7 @@ def main(argv=None):
             row["compile_s"] = compile_s
             if "trainer" in row:
                 config, trainer, compiled, _ = value
-                from relara_jax.relara import run_keys
+                from relara_jax.algos import run_keys
 
                 state = trainer.init(*run_keys(config))
                 timing, _ = bu.time_calls(lambda s, *_, fn=compiled: fn(s), state, warmup=1, repeats=3, carry=True)

@@ -78,8 +78,8 @@ def main(argv=None):
     if args.cache_dir:
         jax.config.update("jax_compilation_cache_dir", args.cache_dir)
 
+    from relara_jax.algos import run_keys
     from relara_jax.cli import compose
-    from relara_jax.relara import run_keys
 
     option_sets = []  # (text, options); a malformed or misspelt set fails here, before any trainer compiles
     try:

@@ -19,9 +19,21 @@ MODULES = {"relara": "relara_jax.relara", "sac": "relara_jax.relara", "td3": "re
 assert set(MODULES) == set(ALGOS)
 
 
-def make_train(config: TrainConfig, task=None, episode_length: int | None = None):
-    """The trainer of `config.algo` (see each module for its algorithm and defaults)."""
+def module_of(config: TrainConfig):
     if config.algo not in MODULES:
         raise ConfigError(f"unknown algo {config.algo!r}; valid choices: {', '.join(MODULES)}")
-    module = importlib.import_module(MODULES[config.algo])
-    return module.make_train(config, task=task, episode_length=episode_length)
+    return importlib.import_module(MODULES[config.algo])
+
+
+def make_train(config: TrainConfig, task=None, episode_length: int | None = None):
+    """The trainer of `config.algo` (see each module for its algorithm and defaults)."""
+    return module_of(config).make_train(config, task=task, episode_length=episode_length)
+
+
+def run_keys(config: TrainConfig):
+    """What `trainer.init` takes: one PRNG key per run of the grid (`config.grid` order), and
+    the runs' hyperparameters (`run_values` of the algorithm's module: ReLara's `Hyper` fields,
+    a baseline's swept value)."""
+    from relara_jax import loop
+
+    return loop.seed_keys(config), module_of(config).run_values(config)

@@ -201,7 +201,7 @@ def actors_of(state) -> dict:
 
 def abstract_state(trainer, mesh=None):
     """The TrainState's shapes, dtypes and shardings, without computing it."""
-    from relara_jax.relara import run_keys
+    from relara_jax.algos import run_keys
     from relara_jax.runner import state_shardings
 
     shapes = jax.eval_shape(trainer.init, *run_keys(trainer.config))

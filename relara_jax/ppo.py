@@ -40,11 +40,21 @@ from flax import struct
 
 from relara_jax import buffer, envs
 from relara_jax.config import TrainConfig
+from relara_jax.loop import (
+    Trainer,
+    TrainState,
+    cond_or_zeros,
+    episode_stats,
+    episode_summary,
+    params_finite,
+    scan_chunk,
+    swept_values,
+)
 from relara_jax.normalization import NORM_EPS, OBS_CLIP, RunningStats, normalize, running_stats, update_stats
-from relara_jax.relara import _cond_or_zeros, episode_stats, episode_summary, params_finite, scan_chunk
 
 REWARD_CLIP = 10.0  # CleanRL's TransformReward clip
 
+run_values = swept_values  # `init` takes the runs' learning rates
 _adam = optax.scale_by_adam(eps=1e-5)  # CleanRL: Adam(lr, eps=1e-5); the learning rate is applied below
 
 
@@ -401,7 +411,7 @@ def make_update(config: TrainConfig, loss_fn: Callable):
                     params, opt_states, metrics = epoch(params, opt_states, lrs, batch, key)
                     return (params, opt_states), metrics
 
-                (params, opt_states), metrics = _cond_or_zeros(~stopped, run, (params, opt_states))
+                (params, opt_states), metrics = cond_or_zeros(~stopped, run, (params, opt_states))
                 ran = (~stopped).astype(jnp.float32)
                 stopped = stopped | (ran > 0) & (metrics["approx_kl"][-1] > p.target_kl)
             return (params, opt_states, stopped), (metrics, ran)
@@ -473,29 +483,6 @@ class RunState:
 @struct.dataclass
 class Counters:
     iteration: jax.Array  # PPO iterations completed; env steps per run = iteration · num_envs · num_steps
-
-
-@struct.dataclass
-class TrainState:
-    runs: RunState
-    counters: Counters
-
-
-@dataclasses.dataclass(frozen=True)
-class Trainer:
-    config: TrainConfig
-    env: Any
-    policy_networks: PPONetworks
-    reward_networks: None
-    init: Any  # (keys [R, 2], values [R]) -> TrainState
-    chunk: Any  # jitted TrainState -> (TrainState, summary {name: [R]})
-    rollout_row: dict
-    traces: dict
-
-    def buffer_bytes(self) -> int:
-        """Bytes of the rollout arrays over the whole sweep."""
-        c = self.config
-        return buffer.row_bytes(self.rollout_row) * c.ppo.num_steps * c.num_envs * c.num_runs
 
 
 def init_agent(networks: PPONetworks, key, env_state) -> AgentState:
@@ -593,6 +580,11 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         reward_networks=None,
         init=jax.jit(init),
         chunk=jax.jit(chunk, donate_argnums=0),
-        rollout_row=rollout_row(task.observation_size, task.action_size, c),
         traces=traces,
+        memory=rollout_bytes(c, rollout_row(task.observation_size, task.action_size, c)),
     )
+
+
+def rollout_bytes(config: TrainConfig, row: dict) -> int:
+    """Bytes of the rollout arrays over the whole sweep."""
+    return buffer.row_bytes(row) * config.ppo.num_steps * config.num_envs * config.num_runs

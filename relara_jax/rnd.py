@@ -34,9 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from relara_jax import normalization, ppo
+from relara_jax import loop, normalization, ppo
 from relara_jax.config import TrainConfig
-from relara_jax.relara import params_finite
+from relara_jax.loop import Trainer, params_finite, swept_values
 
 RND_OBS_CLIP = 5.0
 VALUE_HEADS = ("ext", "int")
@@ -169,9 +169,7 @@ class RunState:
     hyper: Hyper
 
 
-@dataclasses.dataclass(frozen=True)
-class Trainer(ppo.Trainer):
-    rnd_networks: RNDNetworks | None = None
+run_values = swept_values  # `init` takes the runs' intrinsic coefficients
 
 
 def make_train(config: TrainConfig, task=None, episode_length: int | None = None) -> Trainer:
@@ -222,9 +220,9 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             hyper=Hyper(int_coef=jnp.asarray(int_coef, jnp.float32)),
         )
 
-    def init(keys, int_coefs) -> ppo.TrainState:
+    def init(keys, int_coefs) -> loop.TrainState:
         runs = jax.vmap(init_run)(keys, int_coefs)
-        return ppo.TrainState(runs=runs, counters=ppo.Counters(iteration=jnp.zeros((), jnp.int32)))
+        return loop.TrainState(runs=runs, counters=ppo.Counters(iteration=jnp.zeros((), jnp.int32)))
 
     def run_iteration(run: RunState, lr_frac):
         key, key_update = jax.random.split(run.key)
@@ -292,7 +290,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         reward_networks=None,
         init=jax.jit(init),
         chunk=jax.jit(chunk, donate_argnums=0),
-        rollout_row=row,
         traces=traces,
-        rnd_networks=exploration,
+        memory=ppo.rollout_bytes(c, row),
+        parts={"rnd_networks": exploration},
     )

@@ -40,10 +40,10 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from relara_jax.algos import make_train
+from relara_jax.algos import make_train, run_keys
 from relara_jax.config import ConfigError, TrainConfig
+from relara_jax.loop import Trainer, TrainState
 from relara_jax.recorder import MetricsRecorder, truncate_metrics
-from relara_jax.relara import Trainer, TrainState, run_keys
 
 
 class NonFiniteError(RuntimeError):

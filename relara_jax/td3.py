@@ -50,20 +50,13 @@ import numpy as np
 from brax.envs.base import State as EnvState
 from flax import struct
 
-from relara_jax import buffer, envs
+from relara_jax import buffer, envs, loop
 from relara_jax.config import TrainConfig
+from relara_jax.loop import polyak
 from relara_jax.losses import discount_mask
 from relara_jax.networks import MLPTrunk, TanhGaussian, TorchDense, TwinQ
-from relara_jax.relara import (
-    _adam,
-    _adam_step,
-    _cond_or_zeros,
-    _masked_mean,
-    episode_stats,
-    episode_summary,
-    params_finite,
-    scan_chunk,
-)
+
+run_values = loop.swept_values  # `init` takes the runs' exploration noise
 
 
 # -- networks ---------------------------------------------------------------------------------
@@ -161,10 +154,6 @@ def actor_loss(networks: TD3Networks, actor_params, critic_params, obs):
     return loss, {"actor_loss": loss}
 
 
-def polyak(target, online, tau):
-    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
-
-
 # -- state ---------------------------------------------------------------------------------------
 @struct.dataclass
 class AgentState:
@@ -201,12 +190,6 @@ class Counters:
     critic_updates: jax.Array  # critic updates per run so far; the actor updates every policy_frequency-th
 
 
-@struct.dataclass
-class TrainState:
-    runs: RunState
-    counters: Counters
-
-
 def init_agent(networks: TD3Networks, key) -> AgentState:
     actor_params, critic_params = networks.init(key)
     return AgentState(
@@ -214,8 +197,8 @@ def init_agent(networks: TD3Networks, key) -> AgentState:
         critic_params=critic_params,
         target_actor_params=actor_params,
         target_critic_params=critic_params,
-        actor_opt_state=_adam.init(actor_params),
-        critic_opt_state=_adam.init(critic_params),
+        actor_opt_state=loop.adam.init(actor_params),
+        critic_opt_state=loop.adam.init(critic_params),
     )
 
 
@@ -233,7 +216,7 @@ def make_update(networks: TD3Networks, config: TrainConfig):
         (_, critic_metrics), grads = jax.value_and_grad(critic_loss, argnums=1, has_aux=True)(
             networks, agent.critic_params, batch, target
         )
-        critic_params, critic_opt_state = _adam_step(agent.critic_params, agent.critic_opt_state, grads, t.learning_rate)
+        critic_params, critic_opt_state = loop.adam_step(agent.critic_params, agent.critic_opt_state, grads, t.learning_rate)
         agent = agent.replace(critic_params=critic_params, critic_opt_state=critic_opt_state)
 
         # DELAYED UPDATE: ACTOR, THEN TARGETS
@@ -241,7 +224,7 @@ def make_update(networks: TD3Networks, config: TrainConfig):
             (_, metrics), grads = jax.value_and_grad(actor_loss, argnums=1, has_aux=True)(
                 networks, agent.actor_params, agent.critic_params, batch["obs"]
             )
-            actor_params, actor_opt_state = _adam_step(agent.actor_params, agent.actor_opt_state, grads, t.learning_rate)
+            actor_params, actor_opt_state = loop.adam_step(agent.actor_params, agent.actor_opt_state, grads, t.learning_rate)
             agent = agent.replace(
                 actor_params=actor_params,
                 actor_opt_state=actor_opt_state,
@@ -250,33 +233,14 @@ def make_update(networks: TD3Networks, config: TrainConfig):
             )
             return agent, {**metrics, "actor_updated": jnp.ones((), jnp.float32)}
 
-        agent, actor_metrics = _cond_or_zeros(critic_updates % t.policy_frequency == 0, delayed, agent)
+        agent, actor_metrics = loop.cond_or_zeros(critic_updates % t.policy_frequency == 0, delayed, agent)
         return agent, {**critic_metrics, **actor_metrics, "critic_updated": jnp.ones((), jnp.float32)}
 
     return update
 
 
 # -- the trainer -----------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Trainer:
-    config: TrainConfig
-    env: Any
-    policy_networks: TD3Networks
-    reward_networks: None
-    init: Any  # (keys [R, 2], exploration_noise [R]) -> TrainState
-    chunk: Any  # jitted TrainState -> (TrainState, metrics {name: [R]})
-    update: Any  # one run's gradient step (make_update), for tests
-    policy_buffer_row: dict
-    traces: dict  # how many times `chunk` was traced (the retrace guard)
-
-    def buffer_bytes(self) -> int:
-        """Bytes of the replay buffers over the whole sweep."""
-        c = self.config
-        capacity = buffer.capacity_for(c.td3.buffer_size, c.num_envs)
-        return capacity * buffer.row_bytes(self.policy_buffer_row) * c.num_runs
-
-
-def make_train(config: TrainConfig, task=None, episode_length: int | None = None) -> Trainer:
+def make_train(config: TrainConfig, task=None, episode_length: int | None = None) -> loop.Trainer:
     """Builds the TD3 trainer for `config`. `task` replaces the registered env (probe tasks in tests)."""
     c, t = config, config.td3
     if task is None:
@@ -305,10 +269,10 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
             hyper=Hyper(exploration_noise=jnp.asarray(exploration_noise, jnp.float32)),
         )
 
-    def init(keys, exploration_noise) -> TrainState:
+    def init(keys, exploration_noise) -> loop.TrainState:
         runs = jax.vmap(init_run)(keys, exploration_noise)
         zero_count = jnp.zeros((), jnp.int32)
-        return TrainState(runs=runs, counters=Counters(iteration=zero_count, critic_updates=zero_count))
+        return loop.TrainState(runs=runs, counters=Counters(iteration=zero_count, critic_updates=zero_count))
 
     # -------------------------------------------------------------------------------------------
     def collect(run: RunState, iteration):
@@ -333,61 +297,50 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         transition = dict(obs=obs, action=action, reward=env_state.reward, next_obs=env_state.info["final_obs"],
                           terminated=env_state.info["terminated"], truncated=env_state.info["truncated"])
         run = run.replace(env_state=env_state, key=key, policy_buffer=buffer.add(run.policy_buffer, transition))
-        return run, episode_stats(env_state), key_update
+        return run, loop.episode_stats(env_state), key_update
 
-    def iteration(state: TrainState, _):
+    def iteration(state: loop.TrainState, _):
         counters = state.counters
         # COLLECT
         runs, stats, update_keys = jax.vmap(collect, in_axes=(0, None))(state.runs, counters.iteration)
         learning = (counters.iteration + 1) * c.num_envs > t.learning_starts  # transitions stored per run
 
         # UPDATE, grad_steps times, on batches sampled up front
+        def sample(run, key):
+            return buffer.sample(run.policy_buffer, key, (c.grad_steps, t.batch_size))
+
+        def step(runs, batch, key, counters):
+            critic_updates = counters.critic_updates + 1
+            agents, metrics = jax.vmap(update, in_axes=(0, 0, 0, None))(runs.policy_agent, batch, key, critic_updates)
+            return runs.replace(policy_agent=agents), counters.replace(critic_updates=critic_updates), metrics
+
         def updates(carry):
-            runs, counters = carry
-            keys = jax.vmap(lambda k: jax.random.split(k, c.grad_steps + 1))(update_keys)  # [R, G + 1, 2]
-            batches = jax.vmap(lambda b, k: buffer.sample(b, k, (c.grad_steps, t.batch_size)))(runs.policy_buffer, keys[:, 0])
-            batches = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), batches)  # [G, R, B, ...]
-            step_keys = jnp.swapaxes(keys[:, 1:], 0, 1)  # [G, R, 2]
+            return loop.replay_updates(*carry, update_keys, c.grad_steps, sample, step)
 
-            def body(carry, xs):
-                runs, counters = carry
-                batch, key = xs
-                critic_updates = counters.critic_updates + 1
-                agents, metrics = jax.vmap(update, in_axes=(0, 0, 0, None))(runs.policy_agent, batch, key, critic_updates)
-                return (runs.replace(policy_agent=agents), counters.replace(critic_updates=critic_updates)), metrics
-
-            return jax.lax.scan(body, (runs, counters), (batches, step_keys))
-
-        (runs, counters), metrics = _cond_or_zeros(learning, updates, (runs, counters))
+        (runs, counters), metrics = loop.cond_or_zeros(learning, updates, (runs, counters))
         counters = counters.replace(iteration=counters.iteration + 1)
-        return TrainState(runs=runs, counters=counters), (stats, metrics)
+        return loop.TrainState(runs=runs, counters=counters), (stats, metrics)
 
     def summarise(stats, metrics, runs: RunState):
-        out = episode_summary(stats, c.num_envs)
-        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), metrics)  # [I·G, R]
-        critic_mask, actor_mask = flat["critic_updated"], flat["actor_updated"]
-        out["policy_agent/updates"] = jnp.sum(critic_mask, axis=0)
-        out["policy_agent/actor_updates"] = jnp.sum(actor_mask, axis=0)
-        for name, value in flat.items():
-            if not name.endswith("_updated"):
-                out[f"policy_agent/{name}"] = _masked_mean(value, actor_mask if name == "actor_loss" else critic_mask)
+        out = {**loop.episode_summary(stats, c.num_envs), **loop.update_summary("policy_agent", metrics, ("actor_loss",))}
+        out["policy_agent/actor_updates"] = jnp.sum(metrics["actor_updated"], axis=(0, 1))
         agent = runs.policy_agent
-        out["policy_agent/params_finite"] = params_finite(
+        out["policy_agent/params_finite"] = loop.params_finite(
             (agent.actor_params, agent.critic_params, agent.target_actor_params, agent.target_critic_params)
         )
         return out
 
-    chunk, traces = scan_chunk(c, iteration, c.iterations_per_chunk,
+    chunk, traces = loop.scan_chunk(c, iteration, c.iterations_per_chunk,
                                lambda outputs, state: summarise(*outputs, state.runs))
 
-    return Trainer(
+    return loop.Trainer(
         config=c,
         env=env,
         policy_networks=networks,
         reward_networks=None,
         init=jax.jit(init),
         chunk=jax.jit(chunk, donate_argnums=0),
-        update=update,
-        policy_buffer_row=row,
         traces=traces,
+        memory=capacity * buffer.row_bytes(row) * c.num_runs,
+        parts={"update": update},
     )

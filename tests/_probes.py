@@ -119,7 +119,7 @@ def two_chunks_then_runner(trainer, config) -> dict:
     two direct chunks (`traces_after_two`: traces counted after them, for the retrace guard),
     then a whole `runner.train` of the config with the same trainer (`result`)."""
     from relara_jax import runner
-    from relara_jax.relara import run_keys
+    from relara_jax.algos import run_keys
 
     state = trainer.init(*run_keys(config))
     first = jax.tree.map(np.asarray, state.runs)

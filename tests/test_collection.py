@@ -17,7 +17,9 @@ from _probes import constant_heads
 from test_trainer import tiny
 
 from relara_jax import envs
-from relara_jax.relara import make_train, run_keys, select_run
+from relara_jax.algos import run_keys
+from relara_jax.loop import select_run
+from relara_jax.relara import make_train
 
 EPISODE_LENGTH = 13  # a short time limit: every env truncates after iterations 12, 25, 38, 51
 # 8 envs, 2 chunks of 30 iterations (480 rows, well inside the 2000-row buffers). The policy
@@ -244,8 +246,8 @@ def test_reward_agent_on_the_state_alone_trains(natural):
     obs = jnp.asarray([[-0.5, 0.01], [0.2, -0.03]])
     actor = select_run(agent.actor_params, 0)
     key = jax.random.PRNGKey(3)
-    np.testing.assert_array_equal(r_s.losses.suggested_reward(actor, obs, -jnp.ones((2, 1)), key),
-                                  r_s.losses.suggested_reward(actor, obs, jnp.ones((2, 1)), key))
+    np.testing.assert_array_equal(r_s.parts["losses"].suggested_reward(actor, obs, -jnp.ones((2, 1)), key),
+                                  r_s.parts["losses"].suggested_reward(actor, obs, jnp.ones((2, 1)), key))
 
     def expected_updates(agent_config):
         return config.grad_steps * learning_iterations(config, agent_config.burn_in, 0, iterations(config))

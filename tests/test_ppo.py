@@ -15,8 +15,9 @@ import pytest
 from _probes import ProbeTask, f64, two_chunks_then_runner
 
 from relara_jax import evaluate, ppo, runner
+from relara_jax.algos import run_keys
 from relara_jax.cli import compose
-from relara_jax.relara import run_keys, select_run
+from relara_jax.loop import select_run
 
 TINY = ["algo=ppo", "num_envs=4", "ppo.num_steps=8", "ppo.num_minibatches=2", "ppo.update_epochs=2", "chunk_steps=64",
         "total_steps=128", "tensorboard=false", "progress=false"]

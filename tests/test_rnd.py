@@ -15,7 +15,7 @@ from _probes import f64, two_chunks_then_runner
 
 from relara_jax import ppo, rnd, runner
 from relara_jax.cli import compose
-from relara_jax.relara import select_run
+from relara_jax.loop import select_run
 
 TINY = ["algo=rnd", "num_envs=4", "ppo.num_steps=8", "ppo.num_minibatches=2", "ppo.update_epochs=2", "chunk_steps=64",
         "total_steps=128", "tensorboard=false", "progress=false"]

@@ -9,11 +9,13 @@ import pytest
 from _probes import ProbeTask, f64, linear_agent, np_q, np_sample
 
 from relara_jax import buffer, checkpoint, envs, evaluate
+from relara_jax.algos import run_keys
 from relara_jax.config import ConfigError, TrainConfig
+from relara_jax.loop import select_run
 from relara_jax.losses import make_losses, nstep_batch
 from relara_jax.networks import MLPTrunk, ResidualTrunk
 from relara_jax.normalization import normalize
-from relara_jax.relara import make_train, run_keys, select_run
+from relara_jax.relara import make_train
 
 GAMMA = 0.9
 B, N, OBS, ACT = 4, 3, 2, 1

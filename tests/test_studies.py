@@ -130,7 +130,7 @@ def test_field_probe_reads_the_reward_actor_at_velocity_and_action_zero():
     from relara_jax import runner
     from relara_jax.algos import make_train
     from relara_jax.cli import compose
-    from relara_jax.relara import select_run
+    from relara_jax.loop import select_run
 
     config = compose(["env=mountain_car", "seed=[0,1]", "num_envs=4", "chunk_steps=4", "policy_agent.buffer_size=64",
                       "reward_agent.buffer_size=64", "policy_agent.batch_size=8", "reward_agent.batch_size=8",

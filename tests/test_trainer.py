@@ -13,8 +13,10 @@ import pytest
 from _probes import TwoStateProbe
 
 from relara_jax import runner
+from relara_jax.algos import run_keys
 from relara_jax.config import TrainConfig
-from relara_jax.relara import make_train, run_keys, select_run
+from relara_jax.loop import select_run
+from relara_jax.relara import make_train
 
 TINY = dict(
     env="mountain_car",

@@ -16,9 +16,10 @@ import pytest
 from _probes import ProbeTask, constant_heads
 from test_trainer import leaves
 
+from relara_jax.algos import run_keys
 from relara_jax.config import TrainConfig
 from relara_jax.networks import LOG_STD_MAX, LOG_STD_MIN
-from relara_jax.relara import make_train, run_keys
+from relara_jax.relara import make_train
 
 AGENTS = ("policy_agent", "reward_agent")
 COUNTER = {"policy_agent": "policy_updates", "reward_agent": "reward_updates"}

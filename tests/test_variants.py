@@ -7,9 +7,11 @@ import pytest
 from test_trainer import FLOAT_TOL, max_diff, tiny, train_chunks
 
 from relara_jax import runner
+from relara_jax.algos import run_keys
 from relara_jax.cli import compose
 from relara_jax.config import VARIANT_KEYS, ConfigError
-from relara_jax.relara import make_train, run_hyper, run_keys, select_run
+from relara_jax.loop import select_run
+from relara_jax.relara import make_train, run_hyper
 
 # Short episodes, so that time limits happen (bootstrap_truncation has something to change);
 # the policy agent's burn-in ends before the second half (second_half changes the run). One
