@@ -2,7 +2,7 @@
 
 - `relara` (default): ReLara, `relara_jax.relara`; `sac` is the same trainer without its
   reward agent (`reward_agent=off`), the paper's SAC baseline.
-- `td3`: `relara_jax.td3`; `ppo`: `relara_jax.ppo`; `rnd`: `relara_jax.rnd` (RND on PPO).
+- `td3`, `ppo`, `rnd` (RND on PPO): `relara_jax.baselines`, one file each.
 
 Every trainer has the same face (`init`, a jitted `chunk`, `buffer_bytes`, `traces`, `env`,
 `policy_networks`), so the runner, checkpoints, evaluation and the CLI drive them alike.
@@ -14,8 +14,8 @@ import importlib
 
 from relara_jax.config import ALGOS, ConfigError, TrainConfig
 
-MODULES = {"relara": "relara_jax.relara", "sac": "relara_jax.relara", "td3": "relara_jax.td3",
-           "ppo": "relara_jax.ppo", "rnd": "relara_jax.rnd"}
+MODULES = {"relara": "relara_jax.relara", "sac": "relara_jax.relara", "td3": "relara_jax.baselines.td3",
+           "ppo": "relara_jax.baselines.ppo", "rnd": "relara_jax.baselines.rnd"}
 assert set(MODULES) == set(ALGOS)
 
 

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from _probes import ProbeTask, f64, two_chunks_then_runner
 
-from relara_jax import evaluate, ppo, runner
+from relara_jax import evaluate, runner
 from relara_jax.algos import run_keys
+from relara_jax.baselines import ppo
 from relara_jax.cli import compose
 from relara_jax.loop import select_run
 

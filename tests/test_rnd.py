@@ -13,7 +13,8 @@ import optax
 import pytest
 from _probes import f64, two_chunks_then_runner
 
-from relara_jax import ppo, rnd, runner
+from relara_jax import runner
+from relara_jax.baselines import ppo, rnd
 from relara_jax.cli import compose
 from relara_jax.loop import select_run
 

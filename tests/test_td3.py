@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from _probes import LinearTwinQ, ProbeTask, TwoStateProbe, f64, np_q
 
-from relara_jax import algos, runner, td3
+from relara_jax import algos, runner
 from relara_jax.algos import run_keys
+from relara_jax.baselines import td3
 from relara_jax.cli import compose
 from relara_jax.config import TrainConfig
 from relara_jax.loop import select_run

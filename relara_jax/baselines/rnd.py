@@ -1,7 +1,7 @@
 """RND (Burda et al. 2019) on top of PPO, with CleanRL `ppo_rnd_envpool.py`'s choices carried
 over to vector observations.
 
-The PPO part is `relara_jax.ppo`'s: its rollout, GAE, losses, update and chunk, with
+The PPO part is `relara_jax.baselines.ppo`'s: its rollout, GAE, losses, update and chunk, with
 `config.ppo` (its learning rate: the first value of `ppo.learning_rate`). On top of it:
 - a fixed random target MLP and a trained predictor MLP (`rnd.hidden`, `rnd.features`
   outputs, leaky-ReLU, orthogonal gain √2) on raw observations normalised by their own running
@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from relara_jax import loop, normalization, ppo
+from relara_jax import loop, normalization
+from relara_jax.baselines import ppo
 from relara_jax.config import TrainConfig
 from relara_jax.loop import Trainer, params_finite, swept_values
 

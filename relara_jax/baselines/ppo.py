@@ -22,7 +22,7 @@ Where this differs from CleanRL, on purpose:
   the same distribution, without LAPACK calls that stall on a busy CPU.
 
 The pieces (`gae`, the losses, `make_rollout`, `make_update`) are module functions: RND
-(`relara_jax.rnd`) builds on them.
+(`relara_jax.baselines.rnd`) builds on them.
 """
 
 from __future__ import annotations
