@@ -162,7 +162,9 @@ COLUMNS = ("variant", "task", "run", "seed", "beta", "chunk", "env_steps", "wall
            # SAC-family diagnostics (empty for the other algorithms): α and entropy of each agent,
            # and the suggested reward collected in the chunk.
            "policy_agent/alpha", "policy_agent/entropy", "reward_agent/alpha", "reward_agent/entropy",
-           "collected_suggestion_mean", "collected_suggestion_std")
+           "collected_suggestion_mean", "collected_suggestion_std",
+           # the reward agent's critic: its slope in its own action r_S, and in the policy agent's action
+           "reward_agent/critic_slope_suggestion", "reward_agent/critic_slope_action")
 
 
 def parse_args(argv=None):

@@ -91,6 +91,7 @@ class Losses:
     reward_actor: Callable
     alpha: Callable
     suggested_reward: Callable
+    reward_critic_slopes: Callable
 
 
 def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, reward_input: str) -> Losses:
@@ -159,9 +160,22 @@ def make_losses(policy: AgentNetworks, reward: AgentNetworks | None, *, reward_i
         obs = reward_agent_obs(batch["obs"], batch["action"], use_action)
         return actor(reward, actor_params, critic_params, alpha, obs, key)
 
+    def reward_critic_slopes(critic_params, obs, action, suggestion):
+        """How much the RA's critic moves with its own action r_S, against how much it moves with
+        the PA's action a (its input with R(s, a)): mean |∂Q/∂r_S| and mean |∂Q/∂a_j| over the
+        rows (Q: the twin critics' mean), NaN for the second with R(s). A critic flat in r_S
+        gives its actor no gradient."""
+        def q_sum(action, suggestion):
+            q = reward.critic.apply(critic_params, reward_agent_obs(obs, action, use_action), suggestion[..., None])
+            return jnp.sum(jnp.mean(q, axis=0))
+
+        d_action, d_suggestion = jax.grad(q_sum, argnums=(0, 1))(action, suggestion)
+        slope_action = jnp.mean(jnp.abs(d_action)) if use_action else jnp.full((), jnp.nan)
+        return {"critic_slope_suggestion": jnp.mean(jnp.abs(d_suggestion)), "critic_slope_action": slope_action}
+
     def alpha(log_alpha, log_prob, target_entropy):
         """mean(-exp(log α)·(log π + target entropy)), with log π held fixed."""
         loss = jnp.mean(-jnp.exp(log_alpha) * (jax.lax.stop_gradient(log_prob) + target_entropy))
         return loss, {"alpha_loss": loss}
 
-    return Losses(policy_critic, reward_critic, policy_actor, reward_actor, alpha, suggested_reward)
+    return Losses(policy_critic, reward_critic, policy_actor, reward_actor, alpha, suggested_reward, reward_critic_slopes)

@@ -289,11 +289,26 @@ def iteration(r: ReLara, state: loop.TrainState, _):
     return loop.TrainState(runs=runs, counters=counters.replace(iteration=counters.iteration + 1)), (stats, metrics)
 
 
-def summarise(r: ReLara, stats, metrics, runs: RunState) -> dict:
-    """Per-run chunk summaries ([R] each): episodes, suggestions collected, update means, NaN guard."""
+SLOPE_ROWS = 256  # replayed rows on which each chunk measures the RA critic's slopes
+
+
+def critic_slopes(r: ReLara, run: RunState, key) -> dict:
+    """The RA critic's slopes in r_S and in a (`Losses.reward_critic_slopes`) at the chunk's end,
+    on `SLOPE_ROWS` rows of its replay buffer."""
+    rows = buffer.sample(run.reward_buffer, key, (SLOPE_ROWS,))
+    return r.losses.reward_critic_slopes(run.reward_agent.critic_params, seen(r, run, rows["obs"]), rows["action"],
+                                         rows["suggested_reward"])
+
+
+def summarise(r: ReLara, stats, metrics, state: loop.TrainState) -> dict:
+    """Per-run chunk summaries ([R] each): episodes, suggestions collected, update means, the RA
+    critic's slopes, NaN guard."""
     out = loop.episode_summary(stats, r.config.num_envs)
+    runs = state.runs
     agents = {"policy_agent": runs.policy_agent}
     if r.reward:
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(0), state.counters.iteration), r.config.num_runs)
+        out.update({f"reward_agent/{k}": v for k, v in jax.vmap(lambda run, key: critic_slopes(r, run, key))(runs, keys).items()})
         n = stats["episodes"].shape[0] * r.config.num_envs
         mean = jnp.sum(stats["suggestion_sum"], axis=0) / n
         out["collected_suggestion_mean"] = mean
@@ -310,7 +325,7 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     r = build(config, task, episode_length)
     c = r.config
     chunk, traces = loop.scan_chunk(c, lambda state, x: iteration(r, state, x), c.iterations_per_chunk,
-                                    lambda outputs, state: summarise(r, *outputs, state.runs))
+                                    lambda outputs, state: summarise(r, *outputs, state))
     memory = buffer.capacity_for(c.policy_agent.buffer_size, c.num_envs) * buffer.row_bytes(r.policy_row)
     if r.reward:
         memory += buffer.capacity_for(c.reward_agent.buffer_size, c.num_envs) * buffer.row_bytes(r.reward_row)

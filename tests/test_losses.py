@@ -249,3 +249,23 @@ def test_np_mirror_is_faithful(setup):
     m, ls = np_actor(s["pa_actor"], np.asarray(s["batch"]["obs"], np.float64))
     np.testing.assert_allclose(np.asarray(mean), m, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(log_std), ls, rtol=1e-6)
+
+
+def test_reward_critic_slopes_are_the_linear_critics_weights(setup):
+    """For Q = w·[s, a, r_S] + b, ∂Q/∂r_S is the r_S weight and ∂Q/∂a_j the action weights
+    (averaged over the twins); a critic whose r_S weight is zero is flat in its own action."""
+    s = setup
+    losses = make_losses(s["policy"], s["reward"], reward_input="sa")
+    b = s["batch"]
+    slopes = losses.reward_critic_slopes(s["ra_critic"], b["obs"], b["action"], b["suggested_reward"])
+    kernels = np.stack([np.asarray(s["ra_critic"]["params"][n]["kernel"], np.float64)[:, 0] for n in ("q1", "q2")])
+    weights = kernels.mean(0)  # [OBS + ACT + 1]: s, a, then r_S
+    np.testing.assert_allclose(float(slopes["critic_slope_suggestion"]), abs(weights[-1]), rtol=1e-5)
+    np.testing.assert_allclose(float(slopes["critic_slope_action"]), np.mean(np.abs(weights[OBS:OBS + ACT])), rtol=1e-5)
+    flat = jax.tree.map(lambda x: x, s["ra_critic"])
+    for n in ("q1", "q2"):
+        flat["params"][n]["kernel"] = flat["params"][n]["kernel"].at[-1].set(0.0)
+    assert float(losses.reward_critic_slopes(flat, b["obs"], b["action"], b["suggested_reward"])["critic_slope_suggestion"]) == 0.0
+    state_only = make_losses(s["policy"], linear_agent(OBS, [-1.0], [1.0]), reward_input="s")
+    critic = linear_agent(OBS, [-1.0], [1.0]).init(jax.random.PRNGKey(2))[1]
+    assert np.isnan(float(state_only.reward_critic_slopes(critic, b["obs"], b["action"], b["suggested_reward"])["critic_slope_action"]))
