@@ -391,7 +391,8 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
           should_stop: Callable[[], bool] | None = None, run_dir: str | None = None,
           checkpointer=None, metrics_purge_step: int | None = None,
           debug_nan_at_chunk: int | None = None, compiled=None,
-          compile_seconds: float | None = None, overwrite: bool = False) -> RunResult:
+          compile_seconds: float | None = None, overwrite: bool = False,
+          before_compile: Callable[[Trainer], None] | None = None) -> RunResult:
     """Trains every run of the config's grid; returns the final state and the metric rows.
 
     With `write`, the run directory gets the config, the metrics files and checkpoints
@@ -399,7 +400,9 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
     `state`, its `start_chunk`, the run directory and its checkpointer. `compiled` is the
     chunk already compiled by `lower_chunk(trainer).compile()` (the experiments compile
     several programs ahead in threads), with the `compile_seconds` it took. `overwrite` starts
-    a new run again in a directory whose run has no checkpoint (see `plan_run_dir`)."""
+    a new run again in a directory whose run has no checkpoint (see `plan_run_dir`).
+    `before_compile(trainer)` runs once every check has passed, before anything compiles (the
+    command says there what the machine gives the run)."""
     from relara_jax.checkpoint import Checkpointer
 
     new_dir = write and run_dir is None and start_chunk == 0
@@ -412,6 +415,8 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
     mesh = run_mesh(config.num_runs)
     devices = list(mesh.devices.flat) if mesh is not None else jax.devices()[:1]
     check_memory(trainer, devices)
+    if before_compile is not None:
+        before_compile(trainer)
     if new_dir:  # only once every check has passed: a refused run leaves no directory behind
         create_run_dir(run_dir)
     if write:

@@ -19,6 +19,9 @@ every `checkpoint_every` chunks and at the end; the newest `keep_checkpoints` ar
 - A run directory that holds a run is refused; `overwrite=true` starts the run again there
   when it has no checkpoint (a run stopped before its first one), moving its files to
   `<run_dir>/superseded/<date>-<time>/`.
+- On the CPU the command says so before it compiles, with the run's estimated wall time and,
+  for a long run, a run sized for the CPU (`relara_jax.hardware`); where nvidia-smi lists a GPU
+  that jax does not see, it names the line that installs jax's CUDA build.
 - Exit codes: 0 done or stopped cleanly, 2 bad input (one line, before anything compiles),
   3 a loss or parameter became non-finite (the last checkpoint and the metrics stay as they
   were), 130 stopped by a second signal.
@@ -105,9 +108,20 @@ def main(argv: list[str]) -> int:
     )
     if plan is not None and plan.changes:
         print("changed on resume: " + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in plan.changes.items()), flush=True)
+    from relara_jax import hardware
+
+    platform = jax.devices()[0].platform
+    warning = hardware.gpu_warning(platform)
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
+
+    def say_where_it_runs(trainer) -> None:
+        if platform == "cpu":
+            print("\n".join(hardware.cpu_notice(trainer)), flush=True)
+
     try:
         with StopOnSignal() as stop:
-            kwargs = dict(should_stop=stop, debug_nan_at_chunk=_debug_nan_at_chunk())
+            kwargs = dict(should_stop=stop, debug_nan_at_chunk=_debug_nan_at_chunk(), before_compile=say_where_it_runs)
             result = resume(plan, **kwargs) if plan is not None else train(config, overwrite=overwrite, **kwargs)
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)

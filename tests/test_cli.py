@@ -33,7 +33,7 @@ TINY = ["num_envs=4", "grad_steps=1", "chunk_steps=40", "total_steps=80", "polic
         (["policy_agent.lr=3"], "valid keys under policy_agent: batch_size"),
         (["shaping=mean"], "shaping must be one of per_sample, batch_mean"),
         (["reward_agent.active=middle"], "reward_agent.active must be one of always, first_half, second_half"),
-        (["preset=fast"], "valid choices: paper, parallel, sweep"),
+        (["preset=fast"], "valid choices: cpu, paper, parallel, sweep"),
         (["reward_agent=maybe"], "unknown reward_agent; valid choices: off, on"),
         (["compute_dtype=float16"], "compute_dtype must be one of float32, bfloat16"),
         (["algo=td3", "compute_dtype=bfloat16"], "compute_dtype is a ReLara/SAC setting"),
