@@ -1,4 +1,4 @@
-"""Evaluation, rendering and the reward agent's map of trained runs.
+"""The evaluation command: evaluation, rendering and the reward agent's map of trained runs.
 
     python -m relara_jax.evaluate run=<run_dir> [step=<env steps>] [episodes=10] [runs=[0,1]] [out=<path>]
     python -m relara_jax.evaluate run=<run_dir> render=true [runs=[0]] [format=gif|mp4] [video_dir=<dir>|video=<file>]
@@ -34,13 +34,22 @@ index out of range) fails with one line and exit code 2 before anything compiles
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
 import shlex
 import sys
 from typing import Any
+
+from relara_jax.evaluation import abstract_actors, evaluate_actors, format_table, select_runs, setup, summary_rows
+from relara_jax.reward_map import (
+    custom_slice,
+    default_slice,
+    make_suggester,
+    plot_reward_map,
+    slice_inputs,
+    suggested_reward,
+)
 
 DEFAULTS: dict[str, Any] = {
     "run": None,
@@ -144,300 +153,6 @@ def parse_args(argv) -> dict[str, Any]:
     return opts
 
 
-# -- building blocks (also the library API) ---------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class EvalSetup:
-    """The pieces an evaluation needs: the bare task, both agents' networks and the episode length."""
-
-    config: Any
-    task: Any
-    policy: Any
-    reward: Any | None
-    episode_length: int
-
-
-def setup(config) -> EvalSetup:
-    """The task and networks exactly as the trainer builds them (nothing compiles)."""
-    from relara_jax.algos import make_train
-
-    trainer = make_train(config)
-    task = trainer.env.unwrapped  # the bare task, under the training wrappers
-    return EvalSetup(config, task, trainer.policy_networks, trainer.reward_networks, config.task_config().episode_length)
-
-
-def abstract_actors(s: EvalSetup) -> dict:
-    """Shapes of `checkpoint.actors_of(state)`: actor parameters with a leading run axis."""
-    import jax
-
-    keys = jax.ShapeDtypeStruct((s.config.num_runs, 2), jax.numpy.uint32)
-    out = {"policy_agent": jax.eval_shape(jax.vmap(lambda k: s.policy.init(k)[0]), keys)}
-    if s.reward is not None:
-        out["reward_agent"] = jax.eval_shape(jax.vmap(lambda k: s.reward.init(k)[0]), keys)
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), out)
-
-
-def make_rollout(s: EvalSetup, record: bool):
-    """jitted (actor_params [R, ...], keys [E, 2]) -> per-episode statistics [R, E] and, with
-    `record`, episode 0's trajectory of every run (obs, qpos for MJX tasks, and a live mask)."""
-    import jax
-    import jax.numpy as jnp
-
-    from relara_jax.envs import TimeLimit
-
-    env = TimeLimit(s.task, s.episode_length)
-    policy = s.policy
-
-    def snapshot(state):
-        out = {"obs": state.obs}
-        if state.pipeline_state is not None and hasattr(state.pipeline_state, "qpos"):
-            out["qpos"] = state.pipeline_state.qpos
-        return out
-
-    def episode(actor_params, key):
-        state = env.reset(key)
-        zero = jnp.zeros((), jnp.float32)
-
-        def step(carry, _):
-            state, alive, ret, length, success = carry
-            action = policy.mode(actor_params, state.obs)
-            nxt = env.step(state, action)
-            live = alive > 0
-            ret = ret + jnp.where(live, nxt.reward, 0.0)
-            length = length + live.astype(jnp.float32)
-            success = jnp.maximum(success, jnp.where(live, nxt.info["success"], 0.0))
-            alive = jnp.where(live & (nxt.done == 0), 1.0, 0.0).astype(jnp.float32)
-            frame = dict(snapshot(nxt), live=live) if record else {}
-            return (nxt, alive, ret, length, success), frame
-
-        carry, frames = jax.lax.scan(step, (state, jnp.ones((), jnp.float32), zero, zero, zero), None,
-                                     length=s.episode_length)
-        _, _, ret, length, success = carry
-        stats = {"return": ret, "length": length, "success": success}
-        if record:
-            first = dict(snapshot(state), live=jnp.ones((), bool))
-            frames = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, frames)
-        return stats, frames
-
-    def evaluate(actor_params, keys):
-        per_run = jax.vmap(episode, in_axes=(None, 0))
-        stats, frames = jax.vmap(per_run, in_axes=(0, None))(actor_params, keys)
-        return stats, jax.tree.map(lambda x: x[:, 0], frames)  # episode 0 of every run
-
-    return jax.jit(evaluate)
-
-
-def select_runs(actor_params, runs):
-    import jax
-    import numpy as np
-
-    idx = np.asarray(runs)
-    return jax.tree.map(lambda x: x[idx], actor_params)
-
-
-def evaluate_actors(s: EvalSetup, actor_params, episodes: int, eval_seed: int = 0, record: bool = False):
-    """Runs the episodes; returns ({return, length, success}: [R, E] arrays, episode-0 trajectories)."""
-    import jax
-    import numpy as np
-
-    keys = jax.random.split(jax.random.PRNGKey(eval_seed), episodes)
-    stats, frames = make_rollout(s, record)(actor_params, keys)
-    return jax.tree.map(np.asarray, jax.device_get(stats)), jax.tree.map(np.asarray, jax.device_get(frames))
-
-
-def summary_rows(config, runs, stats) -> list[dict[str, Any]]:
-    import numpy as np
-
-    rows = []
-    for i, run in enumerate(runs):
-        seed, value = config.grid[run]
-        returns = np.asarray(stats["return"][i], np.float64)
-        rows.append({
-            "run": int(run),
-            "seed": int(seed),
-            config.row_key: float(value),  # "beta" for ReLara
-            **({"variant": config.run_variant_label(run)} if config.variants else {}),
-            "return_mean": float(returns.mean()),
-            "return_std": float(returns.std()),
-            "success_rate": float(np.mean(stats["success"][i])),
-            "length_mean": float(np.mean(stats["length"][i])),
-            "returns": [float(x) for x in returns],
-        })
-    return rows
-
-
-def format_table(rows, key: str = "beta") -> str:
-    """The evaluation table; `key` is the swept value's column (`config.row_key`)."""
-    width = max(6, len(key))
-    lines = [f"{'run':>4} {'seed':>5} {key:>{width}}  {'return (mean ± std)':>22}  {'success':>7}  {'length':>7}"]
-    for r in rows:
-        lines.append(f"{r['run']:>4} {r['seed']:>5} {r[key]:>{width}.3g}  {r['return_mean']:>11.3f} ± {r['return_std']:<8.3f}"
-                     f"  {r['success_rate']:>7.2f}  {r['length_mean']:>7.1f}" + (f"  {r['variant']}" if "variant" in r else ""))
-    return "\n".join(lines)
-
-
-# -- the reward map ------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class SliceAxis:
-    indices: tuple[int, ...]  # observation entries set to the axis value (several: tied quantities)
-    low: float
-    high: float
-    label: str
-
-
-def default_slice(s: EvalSetup) -> list[SliceAxis]:
-    from relara_jax import envs
-
-    task, n = s.task, s.task.observation_size
-    c = getattr(task, "config", None)
-    if isinstance(task, envs.MountainCar):
-        return [SliceAxis((0,), c.min_position, c.max_position, "car position")]
-    if isinstance(task, envs.AntGoal):
-        z_low, z_high = c.healthy_z_range
-        if c.goal == "height":
-            return [SliceAxis((0, n - 2), z_low, max(z_high, 1.2 * c.threshold), "torso height (m)")]
-        if c.goal == "speed":
-            axis = SliceAxis((n - 2,), -1.5 * c.threshold, 1.5 * c.threshold, "achieved x-speed (m/s), goal entry")
-        else:
-            axis = SliceAxis((n - 2,), 0.0, 1.5 * c.threshold, "achieved distance (m), goal entry")
-        return [axis, SliceAxis((0,), z_low, z_high, "torso height (m)")]
-    if isinstance(task, envs.WalkerKeep):
-        z_low, z_high = c.healthy_z_range
-        return [SliceAxis((0, n - 2), z_low, z_high, "torso height (m)")]
-    if isinstance(task, envs.HumanoidHeight):
-        return [SliceAxis((0,), 0.0, max(1.5, 1.3 * c.threshold), "torso height (m)")]
-    return [SliceAxis((0,), -1.0, 1.0, "obs[0]")]
-
-
-def custom_slice(s: EvalSetup, dims, ranges) -> list[SliceAxis]:
-    n = s.task.observation_size
-    if not isinstance(dims, list) or not 1 <= len(dims) <= 2:
-        raise _config_error(f"dims must list one or two observation indices, e.g. dims=[0] or dims=[{n - 2},0]; got {dims!r}")
-    axes = []
-    for i, d in enumerate(dims):
-        group = d if isinstance(d, list) else [d]
-        if not group or any(isinstance(j, bool) or not isinstance(j, int) or not -n <= j < n for j in group):
-            raise _config_error(f"dims entries must be observation indices in [-{n}, {n - 1}]; got {d!r}")
-        group = tuple(j % n for j in group)
-        if ranges is None:
-            raise _config_error("dims= needs ranges=[[low,high], ...], one pair per entry of dims")
-        if not isinstance(ranges, list) or len(ranges) != len(dims) or not all(
-            isinstance(r, list) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r) and r[0] < r[1]
-            for r in ranges
-        ):
-            raise _config_error(f"ranges must give one [low,high] pair with low < high per entry of dims; got {ranges!r}")
-        axes.append(SliceAxis(group, float(ranges[i][0]), float(ranges[i][1]), f"obs{list(group)}"))
-    return axes
-
-
-def slice_inputs(s: EvalSetup, axes: list[SliceAxis], points: int, velocity: float, action: float, eval_seed: int = 0):
-    """The reward agent's inputs on the slice's grid: ([N, in] array, grid values per axis)."""
-    import jax
-    import numpy as np
-
-    from relara_jax import envs
-
-    if isinstance(s.task, envs.MountainCar):
-        base = np.array([0.0, velocity], np.float32)
-    else:
-        base = np.asarray(jax.device_get(jax.jit(s.task.reset)(jax.random.PRNGKey(eval_seed)).obs), np.float32)
-    values = [np.linspace(a.low, a.high, points, dtype=np.float32) for a in axes]
-    mesh = np.meshgrid(*values, indexing="ij")
-    obs = np.tile(base, (mesh[0].size, 1))
-    for axis, grid in zip(axes, mesh, strict=True):
-        for j in axis.indices:
-            obs[:, j] = grid.ravel()
-    if s.config.reward_agent.input == "sa":
-        obs = np.concatenate([obs, np.full((obs.shape[0], s.task.action_size), action, np.float32)], axis=1)
-    return obs, values
-
-
-def make_suggester(s: EvalSetup, samples: int = 256):
-    """jitted (reward actor params [R, ...], inputs [N, in], key) -> suggested reward of every run
-    at every input: (mode, sample mean, sample std), each [R, N]."""
-    import jax
-    import jax.numpy as jnp
-
-    reward = s.reward
-
-    def stats(params, inputs, key):
-        def one(params):
-            mode = reward.mode(params, inputs)[..., 0]
-            # The same noise at every input (common random numbers): smooth curves over the slice.
-            draw = jax.vmap(lambda x, k: reward.sample(params, x[None], k)[0][0, 0], in_axes=(0, None))
-            draws = jax.vmap(lambda k: draw(inputs, k))(jax.random.split(key, samples))
-            return mode, jnp.mean(draws, 0), jnp.std(draws, 0)
-
-        return jax.vmap(one)(params)
-
-    return jax.jit(stats)
-
-
-def suggested_reward(suggester, reward_actor_params, inputs, seed: int = 0):
-    import jax
-    import numpy as np
-
-    out = suggester(reward_actor_params, jax.numpy.asarray(inputs), jax.random.PRNGKey(seed))
-    return tuple(np.asarray(x) for x in jax.device_get(out))
-
-
-def plot_reward_map(path, s: EvalSetup, axes, values, maps, runs, steps, title):
-    """maps: {step: (mode, mean, std)} each [R, N]; writes a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    config = s.config
-    labels = [f"run {r} (seed {config.grid[r][0]}, β {config.grid[r][1]:g}"
-              + (f", {config.run_variant_label(r)})" if config.variants else ")") for r in runs]
-    if len(axes) == 1:
-        many_steps = len(steps) > 1
-        panels = len(runs) if many_steps else 1
-        cols = min(panels, 3)
-        rows = -(-panels // cols)
-        fig, ax = plt.subplots(rows, cols, figsize=(5.5 * cols, 4 * rows), squeeze=False, sharey=True)
-        ax = ax.ravel()
-        for a in ax[panels:]:
-            a.axis("off")
-        colors = plt.cm.viridis(np.linspace(0, 0.9, max(len(steps), len(runs))))
-        for i in range(len(runs)):
-            a = ax[i if many_steps else 0]
-            for k, step in enumerate(steps):
-                _, mean, std = maps[step]
-                color = colors[k if many_steps else i]
-                label = f"env step {step}" if many_steps else labels[i]
-                mode = maps[step][0]
-                a.plot(values[0], mode[i], color=color, label=label)
-                a.fill_between(values[0], mean[i] - std[i], mean[i] + std[i], color=color, alpha=0.15, lw=0)
-            a.set_xlabel(axes[0].label)
-            if many_steps:
-                a.set_title(labels[i], fontsize=9)
-            a.axhline(0.0, color="grey", lw=0.5)
-        for a in ax[:panels:cols]:
-            a.set_ylabel("suggested reward: mode (line),\nsamples' mean ± std (band)", fontsize=8)
-        ax[panels - 1].legend(fontsize=8)
-    else:
-        fig, ax = plt.subplots(len(steps), len(runs), figsize=(4.5 * len(runs), 3.8 * len(steps)), squeeze=False)
-        extent = (axes[0].low, axes[0].high, axes[1].low, axes[1].high)
-        shape = (len(values[0]), len(values[1]))
-        for k, step in enumerate(steps):
-            _, mean, _ = maps[step]
-            for i in range(len(runs)):
-                a = ax[k, i]
-                im = a.imshow(mean[i].reshape(shape).T, origin="lower", extent=extent, aspect="auto", cmap="coolwarm")
-                a.set_title(f"{labels[i]}, env step {step}", fontsize=8)
-                a.set_xlabel(axes[0].label, fontsize=8)
-                a.set_ylabel(axes[1].label, fontsize=8)
-                fig.colorbar(im, ax=a, label="suggested reward (mean)")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-# -- the command ------------------------------------------------------------------------------------
 def default_eval_name(step, runs, num_runs, opts) -> str:
     """`eval_<step>.json`, tagged with whatever differs from the defaults, so that evaluations
     of other runs, episode counts or start states never overwrite each other."""

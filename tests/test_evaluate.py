@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from test_checkpoint import shared_run
 
-from relara_jax import checkpoint, envs, evaluate, render
+from relara_jax import checkpoint, envs, evaluate, evaluation, render
 from relara_jax.cli import run_cli
 
 
@@ -68,7 +68,7 @@ def test_reward_map_is_the_reward_agents_mode_at_velocity_and_action_zero(run, e
     out, _ = evaluated
     with open(out / "eval_reward_map.json") as f:
         rmap = json.load(f)
-    s = evaluate.setup(checkpoint.load_run_config(run.run_dir))
+    s = evaluation.setup(checkpoint.load_run_config(run.run_dir))
     params = jax.tree.map(lambda x: x[3], run.state.runs.reward_agent.actor_params)  # run 3, env step 60
     x = np.asarray(rmap["values"][0], np.float32)
     inputs = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)  # (position, velocity 0, action 0)
@@ -90,9 +90,9 @@ def test_two_dimensional_reward_map_over_position_and_velocity(run, tmp_path, ca
 
 def test_jitted_episodes_equal_a_step_by_step_rollout(run):
     config = checkpoint.load_run_config(run.run_dir)
-    s = evaluate.setup(config)
+    s = evaluation.setup(config)
     actors = {"policy_agent": run.state.runs.policy_agent.actor_params}
-    stats, frames = evaluate.evaluate_actors(s, evaluate.select_runs(actors["policy_agent"], [1]), 2, eval_seed=5,
+    stats, frames = evaluation.evaluate_actors(s, evaluation.select_runs(actors["policy_agent"], [1]), 2, eval_seed=5,
                                              record=True)
     params = jax.tree.map(lambda x: x[1], actors["policy_agent"])
     env = envs.TimeLimit(s.task, s.episode_length)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from _probes import ProbeTask, f64, two_chunks_then_runner
 
-from relara_jax import evaluate, runner
+from relara_jax import evaluation, runner
 from relara_jax.algos import run_keys
 from relara_jax.baselines import ppo
 from relara_jax.cli import compose
@@ -413,8 +413,8 @@ def test_ppo_learns_to_reach_the_origin():
     result = runner.train(config, write=False, trainer=trainer)
     first = [r["episode_return_mean"] for r in result.rows[:3]]
     last = [r["episode_return_mean"] for r in result.rows[-3:]]
-    setup = evaluate.EvalSetup(config, PointToOrigin(), trainer.policy_networks, None, 30)
-    stats, _ = evaluate.evaluate_actors(setup, result.state.runs.policy_agent.actor_params, episodes=256)
+    setup = evaluation.EvalSetup(config, PointToOrigin(), trainer.policy_networks, None, 30)
+    stats, _ = evaluation.evaluate_actors(setup, result.state.runs.policy_agent.actor_params, episodes=256)
     deterministic = stats["return"].mean(axis=1)
     print(f"PPO on PointToOrigin: first chunk returns {first}, last chunk returns {last}, deterministic policy "
           f"{deterministic}; train {result.train_seconds:.1f} s, compile {result.compile_seconds:.1f} s")

@@ -3,7 +3,7 @@
 MUJOCO_GL is read when mujoco is first imported, and this test session has imported it
 already, so the frames are drawn in a subprocess with MUJOCO_GL unset: importing the
 package must choose the backend itself (OSMesa without a GPU). The episode is the
-evaluation's own (`evaluate.evaluate_actors` with `record=True`: qpos from the MJX rollout)
+evaluation's own (`evaluation.evaluate_actors` with `record=True`: qpos from the MJX rollout)
 of a freshly initialised policy, cut to 6 steps, so only a short MJX rollout compiles."""
 
 from __future__ import annotations
@@ -27,13 +27,13 @@ import sys
 import jax
 import numpy as np
 jax.config.update("jax_compilation_cache_dir", sys.argv[3])
-from relara_jax import evaluate, render
+from relara_jax import evaluation, render
 from relara_jax.config import TrainConfig
 
 config = TrainConfig.from_dict(dict(env="ant_far", env_overrides={"episode_length": 6}, seed=[0, 1], beta=[0.2]))
-s = evaluate.setup(config)
+s = evaluation.setup(config)
 actors = jax.vmap(lambda k: s.policy.init(k)[0])(jax.random.split(jax.random.PRNGKey(0), 2))
-stats, frames = evaluate.evaluate_actors(s, actors, episodes=1, record=True)
+stats, frames = evaluation.evaluate_actors(s, actors, episodes=1, record=True)
 count = int(frames["live"][1].sum())
 import os
 assert os.environ["MUJOCO_GL"] == "osmesa", os.environ["MUJOCO_GL"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from _probes import ProbeTask, f64, linear_agent, np_q, np_sample
 
-from relara_jax import buffer, checkpoint, envs, evaluate
+from relara_jax import buffer, checkpoint, envs, evaluation
 from relara_jax.algos import run_keys
 from relara_jax.config import ConfigError, TrainConfig
 from relara_jax.loop import select_run
@@ -260,8 +260,8 @@ def test_evaluation_reads_the_actor_with_its_statistics(trained):
     and acts on normalised observations."""
     config, trainer, state, _, _ = trained
     actors = checkpoint.actors_of(state)
-    setup = evaluate.EvalSetup(config, trainer.env.unwrapped, trainer.policy_networks, trainer.reward_networks, TIME_LIMIT)
-    assert jax.tree.structure(evaluate.abstract_actors(setup)) == jax.tree.structure(actors)
+    setup = evaluation.EvalSetup(config, trainer.env.unwrapped, trainer.policy_networks, trainer.reward_networks, TIME_LIMIT)
+    assert jax.tree.structure(evaluation.abstract_actors(setup)) == jax.tree.structure(actors)
     obs = jnp.asarray([[-0.5, 0.01], [0.2, -0.03]], jnp.float32)
     actor = select_run(actors["policy_agent"], 0)
     inner = trainer.policy_networks.inner
