@@ -1,33 +1,66 @@
-"""The algorithms behind `algo=`: one `make_train(config)` for all of them.
+"""The algorithms behind `algo=`, in one registry.
 
 - `relara` (default): ReLara, `relara_jax.relara`; `sac` is the same trainer without its
   reward agent (`reward_agent=off`), the paper's SAC baseline.
-- `td3`, `ppo`, `rnd` (RND on PPO): `relara_jax.baselines`, one file each.
+- `td3`, `ppo`, `rnd` (RND on PPO): `relara_jax.baselines`, one file each, with CleanRL's
+  defaults in a settings dataclass of their own (the config's section of the same name).
 
-Every trainer has the same face (`init`, a jitted `chunk`, `buffer_bytes`, `traces`, `env`,
-`policy_networks`), so the runner, checkpoints, evaluation and the CLI drive them alike.
+Every trainer has the same face (`loop.Trainer`), so the runner, checkpoints, evaluation and
+the CLI drive them alike. Adding an algorithm: one module with `make_train(config, task,
+episode_length)` and `run_values(config)` (and, for a settings section, the dataclass, its
+`RULES` and optionally `check_run`), plus one line below (docs/design.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+from typing import TYPE_CHECKING, Any
 
-from relara_jax.config import ALGOS, ConfigError, TrainConfig
+from relara_jax.baselines.ppo import PPOConfig
+from relara_jax.baselines.rnd import RNDConfig
+from relara_jax.baselines.td3 import TD3Config
 
-MODULES = {"relara": "relara_jax.relara", "sac": "relara_jax.relara", "td3": "relara_jax.baselines.td3",
-           "ppo": "relara_jax.baselines.ppo", "rnd": "relara_jax.baselines.rnd"}
-assert set(MODULES) == set(ALGOS)
+if TYPE_CHECKING:  # the config reads this registry, so this module imports it only for annotations
+    from relara_jax.config import TrainConfig
 
 
-def module_of(config: TrainConfig):
-    if config.algo not in MODULES:
-        raise ConfigError(f"unknown algo {config.algo!r}; valid choices: {', '.join(MODULES)}")
-    return importlib.import_module(MODULES[config.algo])
+@dataclasses.dataclass(frozen=True)
+class Algorithm:
+    module: str  # has make_train(config, task, episode_length) and run_values(config)
+    sweep: str  # the hyperparameter vmapped beside the seeds, as the command line names it
+    settings: Any = None  # the dataclass of its config section (named as the algorithm), if it has one
+    sac_agents: bool = False  # trains the SAC-style policy (and reward) agent: β, variants, compute_dtype apply
+    reward_agent: bool = False  # trains ReLara's reward agent
+    storage: str = "replay"  # "replay": buffers of transitions; "rollout": on-policy rollouts
+
+    @property
+    def swept_field(self) -> str | None:
+        """The settings field the sweep takes its values from (None: β)."""
+        return self.sweep.split(".", 1)[1] if self.settings is not None else None
+
+
+ALGORITHMS = {
+    "relara": Algorithm("relara_jax.relara", "beta", sac_agents=True, reward_agent=True),
+    "sac": Algorithm("relara_jax.relara", "beta", sac_agents=True),
+    "td3": Algorithm("relara_jax.baselines.td3", "td3.exploration_noise", TD3Config),
+    "ppo": Algorithm("relara_jax.baselines.ppo", "ppo.learning_rate", PPOConfig, storage="rollout"),
+    "rnd": Algorithm("relara_jax.baselines.rnd", "rnd.int_coef", RNDConfig, storage="rollout"),
+}
+
+
+def module_of(algo: str):
+    """The module of a registered algorithm (imported when first asked for)."""
+    if algo not in ALGORITHMS:
+        from relara_jax.checks import ConfigError
+
+        raise ConfigError(f"unknown algo {algo!r}; valid choices: {', '.join(ALGORITHMS)}")
+    return importlib.import_module(ALGORITHMS[algo].module)
 
 
 def make_train(config: TrainConfig, task=None, episode_length: int | None = None):
     """The trainer of `config.algo` (see each module for its algorithm and defaults)."""
-    return module_of(config).make_train(config, task=task, episode_length=episode_length)
+    return module_of(config.algo).make_train(config, task=task, episode_length=episode_length)
 
 
 def run_keys(config: TrainConfig):
@@ -36,4 +69,4 @@ def run_keys(config: TrainConfig):
     a baseline's swept value)."""
     from relara_jax import loop
 
-    return loop.seed_keys(config), module_of(config).run_values(config)
+    return loop.seed_keys(config), module_of(config.algo).run_values(config)

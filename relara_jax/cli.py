@@ -77,12 +77,11 @@ def _hydra_message(error: Exception, overrides: Sequence[str]) -> str:
         import dataclasses
         import re
 
-        from relara_jax.config import PolicyAgentConfig, PPOConfig, RewardAgentConfig, RNDConfig, TD3Config
+        from relara_jax.config import SETTINGS, PolicyAgentConfig, RewardAgentConfig
 
         match = re.search(r"override '([^']+)'", str(error))
         key = match.group(1) if match else ""
-        groups = {"policy_agent": PolicyAgentConfig, "reward_agent": RewardAgentConfig, "td3": TD3Config,
-                  "ppo": PPOConfig, "rnd": RNDConfig}
+        groups = {"policy_agent": PolicyAgentConfig, "reward_agent": RewardAgentConfig, **SETTINGS}
         group = groups.get(key.split(".")[0])
         if group is not None and "." in key:
             valid = [f.name for f in dataclasses.fields(group)]

@@ -14,10 +14,10 @@ from collections.abc import Mapping
 from typing import Any
 
 from relara_jax import envs
+from relara_jax.algos import ALGORITHMS, PPOConfig, RNDConfig, TD3Config
+from relara_jax.checks import ConfigError, check_buffer, check_section
 
-
-class ConfigError(ValueError):
-    """A configuration that cannot run; the message is one line that names the problem."""
+__all__ = ["ConfigError", "PPOConfig", "RNDConfig", "TD3Config", "TrainConfig"]
 
 
 CHOICES = {
@@ -72,71 +72,17 @@ class RewardAgentConfig(AgentConfig):
     entropy: str = "autotune"
 
 
-# -- baselines (`algo=td3|ppo|rnd`). Defaults: CleanRL's continuous-control scripts, as the
-# paper says it used CleanRL for its baselines. The swept hyperparameter of each (a tuple, one
-# run per value, like ReLara's β) is marked. ------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class TD3Config:
-    """CleanRL `td3_continuous_action.py` (v1.0) defaults."""
-
-    exploration_noise: tuple[float, ...] = (0.1,)  # SWEPT; std of the Gaussian action noise, × action scale
-    learning_rate: float = 3e-4  # actor and critics (Adam)
-    batch_size: int = 256
-    buffer_size: int = 1_000_000
-    learning_starts: int = 25_000  # env steps of uniform random actions before updates start
-    tau: float = 0.005
-    policy_noise: float = 0.2  # target policy smoothing noise std, × action scale
-    noise_clip: float = 0.5  # clip of that noise, × action scale
-    policy_frequency: int = 2  # actor and target updates every this many critic updates
-    hidden: tuple[int, ...] = (256, 256)
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-    """CleanRL `ppo_continuous_action.py` (v1.0) defaults; RND's PPO part uses them too."""
-
-    learning_rate: tuple[float, ...] = (3e-4,)  # SWEPT (for algo=ppo)
-    num_steps: int = 2048  # rollout length per env per update
-    anneal_lr: bool = True  # linear decay to 0 over total_steps
-    gae_lambda: float = 0.95
-    num_minibatches: int = 32
-    update_epochs: int = 10
-    norm_adv: bool = True
-    clip_coef: float = 0.2
-    clip_vloss: bool = True
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    target_kl: float | None = None
-    hidden: tuple[int, ...] = (64, 64)  # tanh MLPs, orthogonal init, state-independent log-std
-    normalize_obs: bool = True  # CleanRL's NormalizeObservation + clip to [-10, 10]
-    normalize_reward: bool = True  # CleanRL's NormalizeReward (discounted-return std) + clip to [-10, 10]
-
-
-@dataclasses.dataclass(frozen=True)
-class RNDConfig:
-    """RND on top of PPO (Burda et al. 2019), with CleanRL `ppo_rnd_envpool.py` defaults where
-    they carry over to vector observations (MLP predictor and target instead of the CNNs)."""
-
-    int_coef: tuple[float, ...] = (1.0,)  # SWEPT; weight of the intrinsic advantage
-    ext_coef: float = 2.0
-    int_gamma: float = 0.99  # non-episodic intrinsic returns
-    update_proportion: float = 0.25  # share of each minibatch that trains the predictor
-    hidden: tuple[int, ...] = (256, 256)  # predictor and target trunks
-    features: int = 64  # output size of predictor and target
-    obs_norm_init_steps: int = 50  # rollout steps of random actions that initialise the observation normaliser
-    learning_rate: float = 1e-4  # predictor (CleanRL shares the PPO optimiser; its learning rate is 1e-4)
-
-
-ALGOS = ("relara", "sac", "td3", "ppo", "rnd")
+ALGOS = tuple(ALGORITHMS)
 # Settings that a ReLara/SAC program can vary from run to run (array leaves of each run's
 # hyperparameters, so several variants share one compiled program): `variants=[{...}, ...]`.
 VARIANT_KEYS = ("beta", "shaping", "bootstrap_truncation", "reward_agent.active", "policy_agent.alpha_lr",
                 "reward_agent.alpha_lr")
 # The swept field of each baseline's group (a tuple field: one value or a list of them).
-SWEPT_FIELDS = {"td3": "exploration_noise", "ppo": "learning_rate", "rnd": "int_coef"}
+SWEPT_FIELDS = {name: a.swept_field for name, a in ALGORITHMS.items() if a.settings is not None}
 # The hyperparameter that `algo` sweeps with vmap (one run per seed × value), as the CLI names it.
-SWEEPS = {"relara": "beta", "sac": "beta", **{group: f"{group}.{key}" for group, key in SWEPT_FIELDS.items()}}
+SWEEPS = {name: a.sweep for name, a in ALGORITHMS.items()}
+# The config sections of the algorithms that have one (each a field of TrainConfig, named as the algorithm).
+SETTINGS = {name: a.settings for name, a in ALGORITHMS.items() if a.settings is not None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,13 +136,18 @@ class TrainConfig:
 
     # -- derived values (computed, never written back) --------------------------------------
     @property
+    def algorithm(self):
+        """The registry entry of `algo` (`relara_jax.algos.ALGORITHMS`)."""
+        return ALGORITHMS[self.algo]
+
+    @property
     def sweep_name(self) -> str:
         """The swept hyperparameter of `algo` ("beta" for ReLara), as the command line names it."""
         return SWEEPS[self.algo]
 
     @property
     def sweep_values(self) -> tuple[float, ...]:
-        if self.algo in ("relara", "sac"):
+        if self.algorithm.sac_agents:
             if self.variants:
                 return tuple(float(dict(v).get("beta", self.betas[0])) for v in self.variants)
             return self.betas
@@ -300,7 +251,7 @@ class TrainConfig:
                 raw[key] = tuple(raw[key]) if isinstance(raw[key], (list, tuple)) else (raw[key],)
         raw["policy_agent"] = _build(PolicyAgentConfig, raw.get("policy_agent", {}), "policy_agent")
         raw["reward_agent"] = _build(RewardAgentConfig, raw.get("reward_agent", {}), "reward_agent")
-        for group, kind in (("td3", TD3Config), ("ppo", PPOConfig), ("rnd", RNDConfig)):
+        for group, kind in SETTINGS.items():
             section = raw.get(group, {})
             if isinstance(section, Mapping):
                 section = dict(section)
@@ -308,7 +259,8 @@ class TrainConfig:
                 if swept in section and not isinstance(section[swept], (list, tuple)):
                     section[swept] = (section[swept],)
             raw[group] = _build(kind, section, group)
-        if raw.get("algo", cls.algo) != "relara":  # only ReLara trains a reward agent (sac is ReLara without it)
+        algo = ALGORITHMS.get(raw.get("algo", cls.algo))
+        if algo is not None and not algo.reward_agent:  # only ReLara trains one (sac is ReLara without it)
             raw["reward_agent"] = dataclasses.replace(raw["reward_agent"], enabled=False)
         config = _build(cls, raw, None)
         config.validate()
@@ -402,7 +354,7 @@ class TrainConfig:
         for agent_name, agent in (("policy_agent", self.policy_agent), ("reward_agent", self.reward_agent)):
             if agent_name == "reward_agent" and not self.reward_agent.enabled:
                 continue
-            self._check_buffer(agent_name, agent.buffer_size, agent.batch_size)
+            check_buffer(agent_name, agent.buffer_size, agent.batch_size, self.num_envs)
             for key in ("actor_lr", "critic_lr", "alpha_lr", "tau"):
                 value = getattr(agent, key)
                 if not isinstance(value, (int, float)) or not value > 0 or (key == "tau" and value > 1):
@@ -430,7 +382,7 @@ class TrainConfig:
     def _validate_variants(self) -> None:
         if not self.variants:
             return
-        if self.algo not in ("relara", "sac"):
+        if not self.algorithm.sac_agents:
             raise ConfigError(f"variants are ReLara/SAC settings; algo={self.algo} sweeps {self.sweep_name}=[...] instead")
         if len(self.betas) > 1:
             raise ConfigError("give beta inside each variant (variants=[{beta:0.1},...]) instead of a beta list")
@@ -450,70 +402,25 @@ class TrainConfig:
             except ConfigError as error:
                 raise ConfigError(f"variant {index} ({self.variant_label(index)}): {error}") from None
 
-    def _check_buffer(self, prefix: str, buffer_size: int, batch_size: int) -> None:
-        """A replay buffer holds whole inserts of `num_envs` rows, and a batch must fit in it."""
-        capacity = (buffer_size // self.num_envs) * self.num_envs
-        if capacity == 0:
-            raise ConfigError(f"{prefix}.buffer_size ({buffer_size}) is smaller than num_envs ({self.num_envs})")
-        if batch_size > capacity:
-            raise ConfigError(f"{prefix}.batch_size ({batch_size}) is larger than its buffer ({capacity} transitions)")
-
     def _validate_baselines(self) -> None:
         if self.algo not in ALGOS:
             raise ConfigError(f"unknown algo {self.algo!r}; valid choices: {', '.join(ALGOS)}")
-        if self.algo not in ("relara", "sac") and self.betas != (0.2,):
+        if not self.algorithm.sac_agents and self.betas != (0.2,):
             raise ConfigError(f"beta is ReLara's setting; algo={self.algo} sweeps {self.sweep_name}=[...] instead")
-        if self.algo not in ("relara", "sac") and self.compute_dtype != "float32":
+        if not self.algorithm.sac_agents and self.compute_dtype != "float32":
             raise ConfigError(f"compute_dtype is a ReLara/SAC setting; algo={self.algo} computes in float32")
-        t, p, r = self.td3, self.ppo, self.rnd
+        from relara_jax.algos import module_of
 
-        def check(key, value, ok, what):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value or not ok(value):
-                raise ConfigError(f"{key} must be {what}, got {value!r}")
-
-        positive_int = (lambda v: isinstance(v, int) and v > 0, "a positive integer")
-        positive = (lambda v: v > 0, "positive")
-        non_negative = (lambda v: v >= 0, "non-negative")
-        unit = (lambda v: 0 <= v <= 1, "in [0, 1]")
-        for key, value, rule in [
-            *(("td3.exploration_noise", v, non_negative) for v in t.exploration_noise),
-            ("td3.learning_rate", t.learning_rate, positive), ("td3.batch_size", t.batch_size, positive_int),
-            ("td3.buffer_size", t.buffer_size, positive_int), ("td3.learning_starts", t.learning_starts, non_negative),
-            ("td3.tau", t.tau, unit), ("td3.policy_noise", t.policy_noise, non_negative),
-            ("td3.noise_clip", t.noise_clip, non_negative), ("td3.policy_frequency", t.policy_frequency, positive_int),
-            *(("ppo.learning_rate", v, positive) for v in p.learning_rate),
-            ("ppo.num_steps", p.num_steps, positive_int), ("ppo.gae_lambda", p.gae_lambda, unit),
-            ("ppo.num_minibatches", p.num_minibatches, positive_int), ("ppo.update_epochs", p.update_epochs, positive_int),
-            ("ppo.clip_coef", p.clip_coef, positive), ("ppo.ent_coef", p.ent_coef, non_negative),
-            ("ppo.vf_coef", p.vf_coef, non_negative), ("ppo.max_grad_norm", p.max_grad_norm, positive),
-            *(("rnd.int_coef", v, non_negative) for v in r.int_coef),
-            ("rnd.ext_coef", r.ext_coef, non_negative), ("rnd.int_gamma", r.int_gamma, unit),
-            ("rnd.update_proportion", r.update_proportion, (lambda v: 0 < v <= 1, "in (0, 1]")),
-            ("rnd.features", r.features, positive_int), ("rnd.obs_norm_init_steps", r.obs_norm_init_steps, non_negative),
-            ("rnd.learning_rate", r.learning_rate, positive),
-        ]:
-            check(key, value, *rule)
-        for group, key in SWEPT_FIELDS.items():
-            if not getattr(getattr(self, group), key):
-                raise ConfigError(f"{group}.{key} must name at least one value")
-        for key, widths in (("td3.hidden", t.hidden), ("ppo.hidden", p.hidden), ("rnd.hidden", r.hidden)):
-            if not widths or any(isinstance(w, bool) or not isinstance(w, int) or w <= 0 for w in widths):
-                raise ConfigError(f"{key} must be a list of positive integers, got {list(widths)}")
-        if self.algo == "td3":
-            self._check_buffer("td3", t.buffer_size, t.batch_size)
-        if self.algo in ("ppo", "rnd"):
-            rollout = self.num_envs * p.num_steps
-            if rollout % p.num_minibatches:
-                raise ConfigError(
-                    f"ppo.num_minibatches ({p.num_minibatches}) must divide the rollout of num_envs x ppo.num_steps "
-                    f"({self.num_envs} x {p.num_steps} = {rollout})"
-                )
-            if self.chunk_steps % rollout:
-                raise ConfigError(
-                    f"chunk_steps ({self.chunk_steps}) must be a multiple of the rollout of num_envs x ppo.num_steps "
-                    f"({rollout}) for algo={self.algo}; e.g. chunk_steps={-(-self.chunk_steps // rollout) * rollout}"
-                )
-
+        for name, algorithm in ALGORITHMS.items():
+            if algorithm.settings is None:
+                continue
+            section = getattr(self, name)
+            if not getattr(section, algorithm.swept_field):
+                raise ConfigError(f"{algorithm.sweep} must name at least one value")
+            check_section(name, section, module_of(name).RULES)
+        check_run = getattr(module_of(self.algo), "check_run", None)
+        if check_run is not None:
+            check_run(self)
 
 def _variant_items(raw: Any) -> tuple[tuple[str, Any], ...]:
     """One variant as sorted (dotted key, value) pairs; nested mappings are flattened."""

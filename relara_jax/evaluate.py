@@ -206,7 +206,7 @@ def main(argv: list[str]) -> int:
     runs = _validate_runs(opts, config)
     steps = _validate_steps(opts, run_dir, step) if opts["reward_map"] else [step]
     if opts["reward_map"] and not config.reward_agent.enabled:
-        why = f"algo={config.algo}" if config.algo not in ("relara", "sac") else "reward_agent.enabled=false"
+        why = "reward_agent.enabled=false" if config.algorithm.sac_agents else f"algo={config.algo}"
         raise _config_error(f"run {run_dir} was trained without a reward agent ({why}): "
                             "there is no suggested reward to map")
     if opts["render"]:

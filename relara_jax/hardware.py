@@ -77,7 +77,7 @@ def run_flops(trainer) -> float | None:
     from relara_jax.checkpoint import abstract_state
 
     c = trainer.config
-    if c.algo not in ("relara", "sac"):
+    if not c.algorithm.sac_agents:
         return None
     runs = abstract_state(trainer).runs  # shapes only: nothing is computed
     total, actors = 0.0, 0.0

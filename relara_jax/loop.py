@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +23,8 @@ import numpy as np
 import optax
 from flax import struct
 
-from relara_jax.config import TrainConfig
+if TYPE_CHECKING:  # the config imports the baselines' settings, so they import it only for annotations
+    from relara_jax.config import TrainConfig
 
 
 @struct.dataclass
@@ -48,6 +49,16 @@ class Trainer:
 
     def buffer_bytes(self) -> int:
         return self.memory
+
+
+def state_shardings(state_shape: TrainState, mesh):
+    """Shardings of any trainer's `TrainState` over a 1-D mesh of the run axis: the runs split
+    along "runs", the shared counters replicated."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    runs = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec("runs")), state_shape.runs)
+    counters = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), state_shape.counters)
+    return state_shape.replace(runs=runs, counters=counters)
 
 
 # -- optimisation --------------------------------------------------------------------------------

@@ -38,11 +38,11 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
 from relara_jax.algos import make_train, run_keys
 from relara_jax.config import ConfigError, TrainConfig
-from relara_jax.loop import Trainer, TrainState
+from relara_jax.loop import Trainer, TrainState, state_shardings
 from relara_jax.recorder import MetricsRecorder, truncate_metrics
 
 
@@ -244,15 +244,16 @@ def check_memory(trainer: Trainer, devices) -> None:
     per_device = needed / len(devices)
     if per_device > 0.85 * free:
         c = trainer.config
-        if c.algo in ("relara", "sac"):
+        if c.algorithm.storage == "rollout":
+            storage, sizes = "the rollout storage needs", f"rollouts of ppo.num_steps {c.ppo.num_steps}"
+            fix = "lower ppo.num_steps or num_envs"
+        elif c.algorithm.sac_agents:
+            storage, fix = "the replay buffers need", "lower buffer_size"
             sizes = (f"buffer sizes {c.policy_agent.buffer_size} (policy agent) and {c.reward_agent.buffer_size} "
                      "(reward agent)")
-            fix = "lower buffer_size"
-        elif c.algo == "td3":
-            sizes, fix = f"td3.buffer_size {c.td3.buffer_size}", "lower td3.buffer_size"
         else:
-            sizes, fix = f"rollouts of ppo.num_steps {c.ppo.num_steps}", "lower ppo.num_steps or num_envs"
-        storage = "the rollout storage needs" if c.algo in ("ppo", "rnd") else "the replay buffers need"
+            storage, fix = "the replay buffers need", f"lower {c.algo}.buffer_size"
+            sizes = f"{c.algo}.buffer_size {getattr(c, c.algo).buffer_size}"
         raise ConfigError(
             f"{storage} {needed / 2**30:.2f} GiB ({per_device / 2**30:.2f} GiB per device) for "
             f"{c.num_runs} run(s) of {c.num_envs} envs with {sizes}, but {devices[0].platform} has "
@@ -265,12 +266,6 @@ def run_mesh(num_runs: int, devices=None) -> Mesh | None:
     devices = list(devices if devices is not None else jax.devices())
     count = max(d for d in range(1, len(devices) + 1) if num_runs % d == 0)
     return Mesh(np.array(devices[:count]), ("runs",)) if count > 1 else None
-
-
-def state_shardings(state_shape: TrainState, mesh: Mesh):
-    runs = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec("runs")), state_shape.runs)
-    counters = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), state_shape.counters)
-    return state_shape.replace(runs=runs, counters=counters)  # any trainer's TrainState class
 
 
 def init_state(trainer: Trainer, mesh: Mesh | None) -> TrainState:
@@ -518,12 +513,12 @@ def train(config: TrainConfig, *, write: bool = True, on_chunk: ChunkCallback | 
 
 
 def resume(plan, *, trainer: Trainer | None = None, **kwargs) -> RunResult:
-    """Continues a run from its newest checkpoint. `plan`: a `checkpoint.ResumePlan` or a run directory.
+    """Continues a run from its newest checkpoint. `plan`: a `resume.ResumePlan` or a run directory.
 
     Restores the full state (refusing a corrupt checkpoint before anything compiles), records
     the resume in `resume_log.jsonl` and the continued config in `config.json`, cuts the
     metrics files back to the checkpoint's rows, then trains the remaining chunks."""
-    from relara_jax.checkpoint import plan_resume
+    from relara_jax.resume import plan_resume
 
     if isinstance(plan, (str, os.PathLike)):
         plan = plan_resume(os.fspath(plan))

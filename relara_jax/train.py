@@ -87,7 +87,7 @@ def main(argv: list[str]) -> int:
     elif overwrite:
         raise ConfigError("overwrite=true starts a run again from its beginning; resume= continues one: drop one of them")
     else:
-        from relara_jax.checkpoint import plan_resume
+        from relara_jax.resume import plan_resume
 
         plan = plan_resume(resume_dir, parse_key_values(rest))  # checked before anything is built
         config = plan.config

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import flax.linen as nn
 import jax
@@ -38,8 +38,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from relara_jax import buffer, envs
-from relara_jax.config import TrainConfig
+from relara_jax import buffer, checks, envs
 from relara_jax.loop import (
     Trainer,
     TrainState,
@@ -52,9 +51,63 @@ from relara_jax.loop import (
 )
 from relara_jax.normalization import NORM_EPS, OBS_CLIP, RunningStats, normalize, running_stats, update_stats
 
+if TYPE_CHECKING:  # the config imports these settings, so this module imports it only for annotations
+    from relara_jax.config import TrainConfig
+
+
 REWARD_CLIP = 10.0  # CleanRL's TransformReward clip
 
 run_values = swept_values  # `init` takes the runs' learning rates
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """CleanRL `ppo_continuous_action.py` (v1.0) defaults; RND's PPO part uses them too."""
+
+    learning_rate: tuple[float, ...] = (3e-4,)  # SWEPT (for algo=ppo)
+    num_steps: int = 2048  # rollout length per env per update
+    anneal_lr: bool = True  # linear decay to 0 over total_steps
+    gae_lambda: float = 0.95
+    num_minibatches: int = 32
+    update_epochs: int = 10
+    norm_adv: bool = True
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    hidden: tuple[int, ...] = (64, 64)  # tanh MLPs, orthogonal init, state-independent log-std
+    normalize_obs: bool = True  # CleanRL's NormalizeObservation + clip to [-10, 10]
+    normalize_reward: bool = True  # CleanRL's NormalizeReward (discounted-return std) + clip to [-10, 10]
+
+
+RULES = {"learning_rate": checks.POSITIVE, "num_steps": checks.POSITIVE_INT, "gae_lambda": checks.UNIT,
+         "num_minibatches": checks.POSITIVE_INT, "update_epochs": checks.POSITIVE_INT, "clip_coef": checks.POSITIVE,
+         "ent_coef": checks.NON_NEGATIVE, "vf_coef": checks.NON_NEGATIVE, "max_grad_norm": checks.POSITIVE}
+
+
+def check_run(config: TrainConfig) -> None:
+    """What PPO (and RND on it) needs of the rest of the config: whole minibatches and chunks."""
+    p = config.ppo
+    rollout = config.num_envs * p.num_steps
+    if rollout % p.num_minibatches:
+        raise checks.ConfigError(
+            f"ppo.num_minibatches ({p.num_minibatches}) must divide the rollout of num_envs x ppo.num_steps "
+            f"({config.num_envs} x {p.num_steps} = {rollout})"
+        )
+    if config.chunk_steps % rollout:
+        raise checks.ConfigError(
+            f"chunk_steps ({config.chunk_steps}) must be a multiple of the rollout of num_envs x ppo.num_steps "
+            f"({rollout}) for algo={config.algo}; e.g. chunk_steps={-(-config.chunk_steps // rollout) * rollout}"
+        )
+
+
+def fixed_total_steps(config: TrainConfig) -> str | None:
+    """Why a resume may not change total_steps (None: it may)."""
+    if config.ppo.anneal_lr:
+        return "ppo.anneal_lr decays the learning rate to 0 over total_steps"
+    return None
 _adam = optax.scale_by_adam(eps=1e-5)  # CleanRL: Adam(lr, eps=1e-5); the learning rate is applied below
 
 

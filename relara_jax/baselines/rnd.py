@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import flax.linen as nn
 import jax
@@ -34,10 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from relara_jax import loop, normalization
+from relara_jax import checks, loop, normalization
 from relara_jax.baselines import ppo
-from relara_jax.config import TrainConfig
 from relara_jax.loop import Trainer, params_finite, swept_values
+
+if TYPE_CHECKING:  # the config imports these settings, so this module imports it only for annotations
+    from relara_jax.config import TrainConfig
 
 RND_OBS_CLIP = 5.0
 VALUE_HEADS = ("ext", "int")
@@ -171,6 +173,28 @@ class RunState:
 
 
 run_values = swept_values  # `init` takes the runs' intrinsic coefficients
+check_run = ppo.check_run  # its PPO part's rollouts
+fixed_total_steps = ppo.fixed_total_steps
+
+
+@dataclasses.dataclass(frozen=True)
+class RNDConfig:
+    """RND on top of PPO (Burda et al. 2019), with CleanRL `ppo_rnd_envpool.py` defaults where
+    they carry over to vector observations (MLP predictor and target instead of the CNNs)."""
+
+    int_coef: tuple[float, ...] = (1.0,)  # SWEPT; weight of the intrinsic advantage
+    ext_coef: float = 2.0
+    int_gamma: float = 0.99  # non-episodic intrinsic returns
+    update_proportion: float = 0.25  # share of each minibatch that trains the predictor
+    hidden: tuple[int, ...] = (256, 256)  # predictor and target trunks
+    features: int = 64  # output size of predictor and target
+    obs_norm_init_steps: int = 50  # rollout steps of random actions that initialise the observation normaliser
+    learning_rate: float = 1e-4  # predictor (CleanRL shares the PPO optimiser; its learning rate is 1e-4)
+
+
+RULES = {"int_coef": checks.NON_NEGATIVE, "ext_coef": checks.NON_NEGATIVE, "int_gamma": checks.UNIT,
+         "update_proportion": (lambda v: 0 < v <= 1, "in (0, 1]"), "features": checks.POSITIVE_INT,
+         "obs_norm_init_steps": checks.NON_NEGATIVE, "learning_rate": checks.POSITIVE}
 
 
 def make_train(config: TrainConfig, task=None, episode_length: int | None = None) -> Trainer:

@@ -1,7 +1,7 @@
 """TD3 (Fujimoto et al. 2018) as one jitted scan: the `algo=td3` baseline.
 
 The algorithm is CleanRL's `td3_continuous_action.py` (v1.0); the defaults live in
-`config.TD3Config` and come from that script's arguments:
+`TD3Config` below and come from that script's arguments:
 - `exploration_noise=0.1` (`--exploration-noise`; SWEPT here, one value per run),
   `learning_rate=3e-4` (`--learning-rate`, one Adam for both critics, one for the actor),
   `batch_size=256` (`--batch-size`), `buffer_size=1e6` (`--buffer-size`),
@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import flax.linen as nn
 import jax
@@ -50,13 +50,42 @@ import numpy as np
 from brax.envs.base import State as EnvState
 from flax import struct
 
-from relara_jax import buffer, envs, loop
-from relara_jax.config import TrainConfig
+from relara_jax import buffer, checks, envs, loop
 from relara_jax.loop import polyak
 from relara_jax.losses import discount_mask
 from relara_jax.networks import MLPTrunk, TanhGaussian, TorchDense, TwinQ
 
+if TYPE_CHECKING:  # the config imports these settings, so this module imports it only for annotations
+    from relara_jax.config import TrainConfig
+
+
 run_values = loop.swept_values  # `init` takes the runs' exploration noise
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """CleanRL `td3_continuous_action.py` (v1.0) defaults."""
+
+    exploration_noise: tuple[float, ...] = (0.1,)  # SWEPT; std of the Gaussian action noise, × action scale
+    learning_rate: float = 3e-4  # actor and critics (Adam)
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 25_000  # env steps of uniform random actions before updates start
+    tau: float = 0.005
+    policy_noise: float = 0.2  # target policy smoothing noise std, × action scale
+    noise_clip: float = 0.5  # clip of that noise, × action scale
+    policy_frequency: int = 2  # actor and target updates every this many critic updates
+    hidden: tuple[int, ...] = (256, 256)
+
+
+RULES = {"exploration_noise": checks.NON_NEGATIVE, "learning_rate": checks.POSITIVE, "batch_size": checks.POSITIVE_INT,
+         "buffer_size": checks.POSITIVE_INT, "learning_starts": checks.NON_NEGATIVE, "tau": checks.UNIT,
+         "policy_noise": checks.NON_NEGATIVE, "noise_clip": checks.NON_NEGATIVE, "policy_frequency": checks.POSITIVE_INT}
+
+
+def check_run(config: TrainConfig) -> None:
+    """What `algo=td3` needs of the rest of the config."""
+    checks.check_buffer("td3", config.td3.buffer_size, config.td3.batch_size, config.num_envs)
 
 
 # -- networks ---------------------------------------------------------------------------------
