@@ -51,6 +51,13 @@ class Trainer:
         return self.memory
 
 
+def jitted_trainer(config: TrainConfig, env, policy_networks, init: Callable, chunk: Callable, traces: dict,
+                   memory: int, reward_networks=None, **parts) -> Trainer:
+    """A `Trainer` whose `init` is jitted and whose `chunk` is jitted with its state donated."""
+    return Trainer(config, env, policy_networks, reward_networks, jax.jit(init), jax.jit(chunk, donate_argnums=0),
+                   traces, memory, parts)
+
+
 def state_shardings(state_shape: TrainState, mesh):
     """Shardings of any trainer's `TrainState` over a 1-D mesh of the run axis: the runs split
     along "runs", the shared counters replicated."""

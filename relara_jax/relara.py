@@ -330,10 +330,9 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     if r.reward:
         memory += buffer.capacity_for(c.reward_agent.buffer_size, c.num_envs) * buffer.row_bytes(r.reward_row)
     normalized = c.normalize_obs  # evaluation reads the actors with the run's statistics
-    return loop.Trainer(
-        config=c, env=r.env, traces=traces, memory=memory * c.num_runs,
-        policy_networks=Normalized(r.policy, r.obs_size) if normalized else r.policy,
+    return loop.jitted_trainer(
+        c, r.env, Normalized(r.policy, r.obs_size) if normalized else r.policy, lambda keys, hyper: init(r, keys, hyper),
+        chunk, traces, memory * c.num_runs,
         reward_networks=Normalized(r.reward, r.obs_size) if normalized and r.reward else r.reward,
-        init=jax.jit(lambda keys, hyper: init(r, keys, hyper)), chunk=jax.jit(chunk, donate_argnums=0),
-        parts={"losses": r.losses, "build": r},
+        losses=r.losses, build=r,
     )

@@ -45,6 +45,7 @@ from relara_jax.loop import (
     cond_or_zeros,
     episode_stats,
     episode_summary,
+    jitted_trainer,
     params_finite,
     scan_chunk,
     swept_values,
@@ -626,16 +627,8 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
         return {"policy_agent/params_finite": params_finite((agent.actor_params, agent.critic_params))}
 
     chunk, traces = make_chunk(c, run_iteration, finite_flags)
-    return Trainer(
-        config=c,
-        env=env,
-        policy_networks=networks,
-        reward_networks=None,
-        init=jax.jit(init),
-        chunk=jax.jit(chunk, donate_argnums=0),
-        traces=traces,
-        memory=rollout_bytes(c, rollout_row(task.observation_size, task.action_size, c)),
-    )
+    return jitted_trainer(c, env, networks, init, chunk, traces,
+                          rollout_bytes(c, rollout_row(task.observation_size, task.action_size, c)))
 
 
 def rollout_bytes(config: TrainConfig, row: dict) -> int:

@@ -308,14 +308,4 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     row = ppo.rollout_row(obs_size, task.action_size, c, value_heads=len(VALUE_HEADS), raw_obs=True)
     row.update(int_reward=np.zeros((), np.float32), rnd_obs=np.zeros((obs_size,), np.float32),
                target_features=np.zeros((r.features,), np.float32))
-    return Trainer(
-        config=c,
-        env=env,
-        policy_networks=networks,
-        reward_networks=None,
-        init=jax.jit(init),
-        chunk=jax.jit(chunk, donate_argnums=0),
-        traces=traces,
-        memory=ppo.rollout_bytes(c, row),
-        parts={"rnd_networks": exploration},
-    )
+    return loop.jitted_trainer(c, env, networks, init, chunk, traces, ppo.rollout_bytes(c, row), rnd_networks=exploration)

@@ -362,14 +362,5 @@ def make_train(config: TrainConfig, task=None, episode_length: int | None = None
     chunk, traces = loop.scan_chunk(c, iteration, c.iterations_per_chunk,
                                lambda outputs, state: summarise(*outputs, state.runs))
 
-    return loop.Trainer(
-        config=c,
-        env=env,
-        policy_networks=networks,
-        reward_networks=None,
-        init=jax.jit(init),
-        chunk=jax.jit(chunk, donate_argnums=0),
-        traces=traces,
-        memory=capacity * buffer.row_bytes(row) * c.num_runs,
-        parts={"update": update},
-    )
+    return loop.jitted_trainer(c, env, networks, init, chunk, traces, capacity * buffer.row_bytes(row) * c.num_runs,
+                               update=update)
