@@ -62,7 +62,8 @@ def parse_args(argv=None):
     p.add_argument("--compile-workers", type=int, default=8)
     p.add_argument("--time-budget", type=float, default=480.0, help="seconds; later rows are skipped past it")
     p.add_argument("--json", default=None)
-    p.add_argument("--doc", default=None, help="Markdown file whose `physics` section is written")
+    p.add_argument("--doc", default=None, help="Markdown file whose `--section` section is written")
+    p.add_argument("--section", default="physics", help="the name of the section of --doc (default: physics)")
     p.add_argument("--quick", action="store_true", help="CPU smoke run: batch 4, one robot, no candidates")
     p.add_argument("--from-json", default=None, metavar="PATH",
                    help="measure nothing: write the `physics` section of --doc from a saved --json file")
@@ -140,7 +141,8 @@ def main(argv=None):
         with open(args.from_json) as f:
             results = json.load(f)
         if args.doc:
-            bu.write_section(args.doc, "physics", render(results, results.get("command") or "python -m experiments.bench_physics"))
+            bu.write_section(args.doc, args.section,
+                             render(results, results.get("command") or "python -m experiments.bench_physics"))
         return results
     start = time.perf_counter()
     command = bu.display_command("experiments/bench_physics.py", argv if argv is not None else sys.argv[1:], os.getcwd())
@@ -194,7 +196,7 @@ def main(argv=None):
         bu.record_row(results, row, args.json)
     ahead.close(wait=False)
     if args.doc:
-        bu.write_section(args.doc, "physics", render(results, command))
+        bu.write_section(args.doc, args.section, render(results, command))
     return results
 
 

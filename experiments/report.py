@@ -29,9 +29,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_RUN = "not yet run"
 NOT_IMPLEMENTED = "not yet implemented"
 # Table 1's variants (experiments/studies.py) and their labels, in plotting order.
-BASELINE_LABELS = (("relara", "ReLara"), ("relara_batch_mean", "ReLara, batch-mean r_S"), ("sac", "SAC"),
-                   ("sac_cleanrl", "SAC, CleanRL's settings"), ("td3", "TD3"), ("ppo", "PPO"), ("rnd", "RND"),
-                   ("explors", "ExploRS"), ("rosa", "ROSA"))
+BASELINE_LABELS = (("relara", "ReLara"), ("relara_batch_mean", "ReLara, batch-mean r_S"),
+                   ("relara_constant", "ReLara, r_S = +1"), ("sac", "SAC"), ("sac_cleanrl", "SAC, CleanRL's settings"),
+                   ("td3", "TD3"), ("ppo", "PPO"), ("rnd", "RND"), ("explors", "ExploRS"), ("rosa", "ROSA"))
 
 # Our task -> the paper's name, for the tables (robot_reach and robot_push have no learning runs yet).
 PAPER_NAMES = {
@@ -88,7 +88,8 @@ PAPER_T4 = {
 }
 
 COMMANDS = {
-    "table1": "python -m experiments.studies table1 --seeds 5 --total-steps 1e6",
+    "table1": "python -m experiments.studies table1 --seeds 8",
+    "table1_1m": "python -m experiments.studies table1 --seeds 5 --total-steps 1e6 (with the earlier parallel preset)",
     "table2": "python -m experiments.studies table2 --seeds 5 --total-steps 1e6",
     "table3": "python -m experiments.studies table3 --seeds 5 --total-steps 1e6",
     "table4": "python -m experiments.studies table4 --seeds 5 --total-steps 1e6",
@@ -138,16 +139,26 @@ def load(results: str) -> dict[str, dict[tuple[str, str], list[dict]]]:
 
 def resolve_aliases(data) -> dict[tuple[str, str, str], tuple[str, str]]:
     """Fills each aliased (study, variant) of `studies.ALIASES` that has no CSV of its own with
-    the rows of the variant it reuses (`studies.py` trains it only once: same config). Returns
-    {(study, task, variant): (other study, other variant)} of the cells filled."""
+    the rows of the variant it reuses (`studies.py` trains it only once: same config), from the
+    other study or from its earlier 1M-step runs (`<other>_1m`): the one whose runs trained as many
+    env steps as the study's own variants on that task. Returns {(study, task, variant): (other
+    study, other variant)} of the cells filled."""
     from experiments import studies
+
+    def steps(rows):
+        return max(r["env_steps"] for r in rows)
 
     filled = {}
     for (study, variant), (other, other_variant) in studies.ALIASES.items():
-        for (task, v), rows in list(data.get(other, {}).items()):
-            if v == other_variant and (task, variant) not in data.get(study, {}):
+        for source in (other, f"{other}_1m"):
+            for (task, v), rows in list(data.get(source, {}).items()):
+                if v != other_variant or (task, variant) in data.get(study, {}):
+                    continue
+                own = [r for (t, _), r in data.get(study, {}).items() if t == task]
+                if own and steps(own[0]) != steps(rows):
+                    continue
                 data[study][(task, variant)] = rows
-                filled[(study, task, variant)] = (other, other_variant)
+                filled[(study, task, variant)] = (source, other_variant)
     return filled
 
 
@@ -407,15 +418,185 @@ def presets_image(doc_dir, png, title, alt, task, series):
 # -- sections --------------------------------------------------------------------------------------
 
 
+def final_return(chunks):
+    """A run's mean episodic return over its last 10% of chunks (chunks with no ended episode left out)."""
+    return _mean([c["episode_return_mean"] for c in chunks[-max(1, math.ceil(0.1 * len(chunks))):]])
+
+
+def bootstrap_difference(a, b, resamples=10_000, seed=0):
+    """(mean(a) - mean(b), 2.5% and 97.5% percentiles of the same difference over `resamples`
+    resamplings of each group's runs with replacement): a 95% percentile bootstrap interval."""
+    import numpy as np
+
+    a, b = np.asarray(_finite(a)), np.asarray(_finite(b))
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    diffs = (rng.choice(a, (resamples, len(a))).mean(1) - rng.choice(b, (resamples, len(b))).mean(1))
+    lo, hi = np.percentile(diffs, [2.5, 97.5])
+    return float(a.mean() - b.mean()), float(lo), float(hi)
+
+
+def until(rows, env_steps):
+    """The rows of chunks that end at or before `env_steps`."""
+    return [r for r in rows if r["env_steps"] <= env_steps]
+
+
+def table1_cells(task, rows):
+    """One Table 1 cell: final return (last 10%), mean return over training, final value of the task's
+    goal metric, how many runs reach the goal, and the medians of their env steps and seconds to it
+    (compile plus train seconds of the program, which trains all its runs at once)."""
+    metric, threshold = studies.goal_of(task)
+    runs = by_run(rows)
+    finals, wholes, metric_final, steps_to, seconds_to = [], [], [], [], []
+    for chunks in runs.values():
+        finals.append(final_return(chunks))
+        wholes.append(_mean([c["episode_return_mean"] for c in chunks]))
+        tail = chunks[-max(1, math.ceil(0.1 * len(chunks))):]
+        metric_final.append(_mean([c.get(metric, float("nan")) for c in tail]))
+        hit = next((c for c in chunks if isinstance(c.get(metric), float) and c[metric] >= threshold), None)
+        if hit is not None:
+            steps_to.append(float(hit["env_steps"]))
+            seconds_to.append(time_to_goal(chunks, metric, threshold))
+    return {"final": finals, "whole": wholes, "metric": metric_final, "reached": len(steps_to), "runs": len(runs),
+            "steps_to": median(steps_to), "seconds_to": median(seconds_to)}
+
+
+TABLE1_REFERENCE = "sac"  # the differences are each column minus SAC on our recipe
+
+
 def section_table1(results, data, doc_dir):
+    """Table 1 at each task's budget: every column's figures, and each column minus SAC with a 95%
+    bootstrap interval at the env steps both trained; plots against wall clock and env steps."""
     data = data.get("table1", {})
     lines, cards = header_lines(results, "table1", data, COMMANDS["table1"])
+    out = ["## Table 1: ReLara vs the baselines at each task's budget", "", *lines, ""]
+    if not data:
+        return "\n".join(out + [honesty(cards, results, "table1"), ""])
+    labels = dict(BASELINE_LABELS)
+    header = ["task", "column", "runs", "env steps per run", "final return (last 10%)", "mean return over training",
+              "goal metric (last 10%)", "runs at the goal", "env steps to the goal (median)",
+              "seconds to the goal (median, compile included)", "program: runs, train s, aggregate env steps/s"]
+    diff_header = ["task", "column", "at env steps", "final return: column - SAC [95% interval]",
+                   "mean return over training: column - SAC [95% interval]", "paper: ReLara - SAC"]
+    table, diffs, plots = [], [], []
+    for task in TASKS + ("robot_reach", "robot_push"):
+        present = [v for v, _ in BASELINE_LABELS if (task, v) in data]
+        if not present:
+            continue
+        metric, threshold = studies.goal_of(task)
+        for v in present:
+            rows, meta = data[(task, v)], load_meta(results, "table1", task, v)
+            c = table1_cells(task, rows)
+            stopped = meta.get("stopped")
+            steps = f"{int(max(r['env_steps'] for r in rows)):,}" + (f" of {stopped['of']:,} (stopped at the time limit)"
+                                                                       if stopped else "")
+            program = (f"{bu.program_runs(meta)}, {meta['train_s']:.0f} s, {bu.fmt_rate(aggregate_rate(rows))}"
+                       if meta.get("train_s") else "–")
+            table.append([f"`{task}`", labels[v], str(c["runs"]), steps, fmt(mean_se(c["final"])),
+                          fmt(mean_se(c["whole"])), f"{metric.replace('episode_return_mean', 'return')} "
+                          f"{fmt(mean_se(c['metric']))} (goal {threshold:g})", f"{c['reached']} of {c['runs']}",
+                          f"{c['steps_to']:,.0f}" if c["reached"] else "not reached",
+                          f"{c['seconds_to']:.0f}" if c["reached"] else "not reached", program])
+        if TABLE1_REFERENCE in present:
+            ref = data[(task, TABLE1_REFERENCE)]
+            for v in present:
+                if v == TABLE1_REFERENCE:
+                    continue
+                common = min(max(r["env_steps"] for r in data[(task, v)]), max(r["env_steps"] for r in ref))
+                a, b = table1_cells(task, until(data[(task, v)], common)), table1_cells(task, until(ref, common))
+                cells = []
+                for key in ("final", "whole"):
+                    d, lo, hi = bootstrap_difference(a[key], b[key])
+                    cells.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]")
+                paper = PAPER_T1.get(PAPER_NAMES.get(task, ""))
+                paper_diff = "–"
+                if paper and v == "relara":
+                    relara_p, sac_p = (float(paper[PAPER_T1_COLS.index(k)].split(" ")[0]) for k in ("ReLara", "SAC"))
+                    paper_diff = f"{relara_p - sac_p:+.2f} (whole training)"
+                diffs.append([f"`{task}`", labels[v], f"{int(common):,}", *cells, paper_diff])
+        png = os.path.join("plots", f"table1_{task}.png")
+        plot_recipe(os.path.join(doc_dir, png), task, [(labels[v], data[(task, v)]) for v in present])
+        plots.append(f"![{task}: return against wall clock and env steps]({png})")
+    note = ("Each column's runs are seeds 0-7 vmapped in one program (the ReLara columns, which differ only in the "
+            "shaping, share one program of 24 runs). Final: the last 10% of chunks; mean over training: the mean over "
+            "all chunks, the paper's statistic; both mean ± s.e. over seeds. Goal: the recipe study's goal on its "
+            "four tuning tasks, a success rate of 0.6 elsewhere; the steps and seconds to it are the medians over "
+            "the runs that reach it, the seconds from the program's start (its compile included), so they depend on "
+            "how many runs the program trains. The differences compare each column with SAC on our recipe at the "
+            "env steps both trained, with a 95% percentile bootstrap interval over seeds (10,000 resamples).")
+    return "\n".join(out + [note, "", bu.markdown_table(header, table), "", bu.markdown_table(diff_header, diffs), "",
+                             *plots, "", section_reward_agent(data, doc_dir), honesty(cards, results, "table1"), ""])
+
+
+DIAGNOSTIC = ("reward_agent/critic_slope_suggestion", "reward_agent/critic_slope_action", "collected_suggestion_mean",
+              "collected_suggestion_std")
+
+
+def section_reward_agent(data, doc_dir):
+    """What the reward agent learns: its critic's mean |dQ/dr_S| against its mean |dQ/da| on the
+    batch, and the mean and spread of the suggestions collected, per ReLara column, median over
+    runs at a few chunks; one plot per task."""
+    header = ["task", "column", "env steps", "|dQ/dr_S|", "|dQ/da|", "ratio", "suggestion mean", "suggestion std"]
+    table, plots = [], []
+    for task in TASKS + ("robot_reach", "robot_push"):
+        present = [v for v in ("relara", "relara_batch_mean", "relara_constant") if (task, v) in data]
+        if not present:
+            continue
+        series = {}
+        for v in present:
+            by_steps = defaultdict(list)
+            for r in data[(task, v)]:
+                by_steps[r["env_steps"]].append(r)
+            steps = sorted(by_steps)
+            series[v] = (steps, {k: [median([r.get(k, float("nan")) for r in by_steps[s]]) for s in steps]
+                                 for k in DIAGNOSTIC})
+            for i in sorted({0, len(steps) // 3, 2 * len(steps) // 3, len(steps) - 1}):
+                s, q = steps[i], {k: series[v][1][k][i] for k in DIAGNOSTIC}
+                table.append([f"`{task}`", dict(BASELINE_LABELS)[v], f"{int(s):,}", f"{q[DIAGNOSTIC[0]]:.3f}",
+                              f"{q[DIAGNOSTIC[1]]:.3f}", f"{q[DIAGNOSTIC[0]] / q[DIAGNOSTIC[1]]:.2f}",
+                              f"{q[DIAGNOSTIC[2]]:+.3f}", f"{q[DIAGNOSTIC[3]]:.3f}"])
+        png = os.path.join("plots", f"reward_agent_{task}.png")
+        plot_reward_agent(os.path.join(doc_dir, png), task, series)
+        plots.append(f"![{task}: the reward agent's critic slopes and suggestions]({png})")
+    if not table:
+        return ""
+    return "\n".join(["### What the reward agent learns", "",
+                       "The reward agent's critic Q(s, a, r_S) on a batch at each chunk's end: the mean |dQ/dr_S| "
+                       "(its slope in its own action) against the mean |dQ/da| (its slope in the policy agent's "
+                       "action), and the mean and standard deviation of the suggestions r_S collected in the chunk; "
+                       "medians over runs. A uniform suggestion on [-1, 1] has a standard deviation of 0.577.", "",
+                       bu.markdown_table(header, table), "", *plots, ""])
+
+
+def plot_reward_agent(path, task, series):
+    """Left: |dQ/dr_S| and |dQ/da| against env steps per column; right: the suggestions' mean and std."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4), dpi=100)
+    for v, (steps, q) in series.items():
+        label = dict(BASELINE_LABELS)[v]
+        (line,) = axes[0].plot(steps, q[DIAGNOSTIC[0]], label=f"{label}: |dQ/dr_S|")
+        axes[0].plot(steps, q[DIAGNOSTIC[1]], "--", color=line.get_color(), label=f"{label}: |dQ/da|")
+        (line,) = axes[1].plot(steps, q[DIAGNOSTIC[2]], label=f"{label}: mean")
+        axes[1].plot(steps, q[DIAGNOSTIC[3]], "--", color=line.get_color(), label=f"{label}: std")
+    axes[0].set_title(f"{task}: the reward agent's critic slopes")
+    axes[1].set_title(f"{task}: the suggestions collected")
+    for ax in axes:
+        ax.set_xlabel("env steps per run")
+        ax.legend(fontsize=6)
+    _save(plt, fig, path)
+
+
+def section_table1_1m(results, data, doc_dir):
+    """The 1M-step table of the earlier parallel preset (2048 envs, 12 gradient steps at batch 1024,
+    α from 1, one-step targets), the paper's seven columns beside it."""
+    data = data.get("table1_1m", {})
+    lines, cards = header_lines(results, "table1_1m", data, COMMANDS["table1_1m"])
     header = ["Task", "env steps/run", "ReLara ours (whole training)", "ReLara ours (final 10%)", "ReLara paper",
               "SAC ours (whole training)", "SAC ours (final 10%)", "SAC paper"]
     header += [f"{b} ours (paper)" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
     header += ["run-chunks with an ended episode (" + " / ".join(lb for _, lb in BASELINE_LABELS) + ")"]
     table = []
-    plots = []
     for task in TASKS + MISSING_TASKS:
         name = PAPER_NAMES.get(task, task)
         paper = dict(zip(PAPER_T1_COLS, PAPER_T1[name], strict=True))
@@ -428,12 +609,6 @@ def section_table1(results, data, doc_dir):
             for v, col in (("relara", "ReLara"), ("sac", "SAC")):
                 s = stats[v]
                 row += [fmt_task(task, s[0]) if s else NOT_RUN, fmt_task(task, s[1]) if s else NOT_RUN, paper[col]]
-            if stats["relara"] or stats["sac"]:
-                png = f"table1_{task}.png"
-                series = [(label, data[(task, v)]) for v, label in BASELINE_LABELS if (task, v) in data]
-                plot_curves(os.path.join(doc_dir, "plots", png), f"{name}: " + " vs ".join(lb for lb, _ in series),
-                            series)
-                plots.append(f"![{name}](plots/{png})")
         for b in ("TD3", "PPO", "RND"):
             rows = data.get((task, b.lower())) if task not in MISSING_TASKS else None
             if rows:
@@ -445,7 +620,7 @@ def section_table1(results, data, doc_dir):
         row += [" / ".join(ended_chunks(data.get((task, v), [])) for v, _ in BASELINE_LABELS)
                 if task not in MISSING_TASKS else "–"]
         table.append(row)
-    body = ["## Table 1: ReLara vs the baselines", "", *lines, "",
+    body = ["## Table 1 at 1M env steps, with the earlier parallel preset", "", *lines, "",
             "Ours: average episodic return over the whole of training (the mean over chunks of each run's "
             "`episode_return_mean`, then mean ± standard error across seeds, as the paper's Table 1), and the "
             "final return (the last 10% of training). The paper's MountainCar row is scaled by 1/100 (its "
@@ -455,9 +630,7 @@ def section_table1(results, data, doc_dir):
             "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
             "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
             "episodes, biased towards the episodes that end early.", "",
-            bu.markdown_table(header, table), "", honesty(cards, results, "table1"), ""]
-    if plots:
-        body += ["Learning curves (mean ± s.e. across seeds):", "", *plots, ""]
+            bu.markdown_table(header, table), "", honesty(cards, results, "table1_1m"), ""]
     return "\n".join(body)
 
 
@@ -671,7 +844,7 @@ def at_wall_clock(task, rows, seconds):
 def presets_wall_clock(data):
     """The presets at equal wall clock: at the paper preset's train wall time T, and at the
     parallel preset's T2, the env steps each had reached and its return so far."""
-    presets, table1 = data.get("presets", {}), data.get("table1", {})
+    presets, table1 = data.get("presets", {}), data.get("table1_1m", {})
     header = ["Task", "budget", "variant", "card", "env steps/run by then", "return (chunks so far)"]
     table = []
     for task in TASKS:
@@ -698,7 +871,7 @@ def presets_wall_clock(data):
 
 def presets_plots(data, doc_dir):
     """One PNG per task with presets data: both presets, and Table 1's 1M-step parallel runs."""
-    presets, table1 = data.get("presets", {}), data.get("table1", {})
+    presets, table1 = data.get("presets", {}), data.get("table1_1m", {})
 
     def series_of(name, rows):
         return f"{name}, {int(max(r['env_steps'] for r in rows)):,} steps, {rows[0].get('card', '')}", rows
@@ -736,7 +909,7 @@ def final_value(rows, key):
 
 
 def section_alpha(results, data, _doc_dir):
-    study, table1 = data.get("alpha", {}), data.get("table1", {})
+    study, table1 = data.get("alpha", {}), data.get("table1_1m", {})
     lines, cards = header_lines(results, "alpha", study, COMMANDS["alpha"])
     columns = (("SAC, α lr 1e-4 (Table 1)", table1, "sac"), ("SAC, α lr 3e-3", study, "sac"),
                ("ReLara, α lr 1e-4 (Table 1)", table1, "relara"), ("ReLara, α lr 3e-3", study, "relara"),
@@ -970,7 +1143,8 @@ def plot_recipe(path, task, series):
     _save(plt, fig, path)
 
 
-SECTIONS = (("results-table1", section_table1), ("results-table2", section_table2),
+SECTIONS = (("results-table1", section_table1), ("results-table1_1m", section_table1_1m),
+            ("results-table2", section_table2),
             ("results-table3", section_table3), ("results-table4", section_table4),
             ("results-quirks", section_quirks), ("results-presets", section_presets),
             ("results-figure4", section_figure4), ("results-alpha", section_alpha), ("results-batch", section_batch),

@@ -56,7 +56,7 @@ from relara_jax.conf import presets
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 TASKS = ("ant_stand", "ant_speed", "ant_far", "ant_very_far", "walker_keep", "humanoid_keep", "humanoid_stand",
-         "mountain_car")
+         "mountain_car", "robot_reach", "robot_push")
 BETAS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
 # The batch study's candidates: (num_envs, grad_steps, batch size of both agents).
@@ -100,6 +100,12 @@ RECIPE_GOALS = {"ant_far": ("success_rate", 0.6), "walker_keep": ("episode_retur
                 "humanoid_keep": ("episode_return_mean", 100.0), "mountain_car": ("success_rate", 0.9)}
 
 
+# Table 1's time to a threshold: the tuning tasks' goals, and a success rate of 0.6 on the others.
+def goal_of(task: str) -> tuple[str, float]:
+    """(metric, threshold) of a task for Table 1's time to a threshold."""
+    return RECIPE_GOALS.get(task, ("success_rate", 0.6))
+
+
 def recipe_variant(recipe: str, algo: str) -> str:
     return f"{recipe}__{algo}"
 
@@ -107,7 +113,7 @@ def recipe_variant(recipe: str, algo: str) -> str:
 # study -> list of (variant, overrides). `preset` is filled in per variant (the presets study sets its own).
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "table1": [("relara", ["beta=0.2"]), ("relara_batch_mean", ["beta=0.2", "shaping=batch_mean"]),
-               ("sac", ["reward_agent=off"]), ("sac_cleanrl", ["algo=sac_cleanrl"]), ("td3", ["algo=td3"]),
+               ("relara_constant", ["beta=0.2", "shaping=constant"]), ("sac", ["reward_agent=off"]), ("sac_cleanrl", ["algo=sac_cleanrl"]), ("td3", ["algo=td3"]),
                ("ppo", ["algo=ppo"]), ("rnd", ["algo=rnd"]), ("explors", ["algo=explors"]), ("rosa", ["algo=rosa"])],
     "table2": [("sa", ["beta=0.2", "reward_agent.input=sa"]), ("s", ["beta=0.2", "reward_agent.input=s"])],
     "table3": [(a, ["beta=0.2", f"reward_agent.active={a}"]) for a in ("always", "first_half", "second_half")],
@@ -182,7 +188,8 @@ def parse_args(argv=None):
     p.add_argument("--seeds", type=int, default=None,
                    help=f"seeds 0..N-1, vmapped in one program (default: {DEFAULT_SEEDS}; "
                         + "; ".join(f"{n} for {study}" for study, n in STUDY_SEEDS.items()) + ")")
-    p.add_argument("--total-steps", type=float, default=1e6, help="env steps per run")
+    p.add_argument("--total-steps", type=float, default=None,
+                   help="env steps per run (default: each task's budget under the preset, as the train command has it)")
     p.add_argument("--preset", default="parallel", choices=presets(),
                    help="preset of every variant (the presets study runs both)")
     p.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE", help="overrides appended to every variant")
@@ -211,18 +218,21 @@ def overrides_for(args, task: str, variant_overrides: list[str], study: str | No
     settings of the command (the seeds and the env-steps multiple of `study`/`variant`, when
     given: `STUDY_SEEDS`, `STEP_FACTORS`), then `--extra`."""
     seeds = args.seeds if args.seeds is not None else STUDY_SEEDS.get(study, DEFAULT_SEEDS)
-    total_steps = int(args.total_steps * STEP_FACTORS.get((study, variant), 1.0))
     has_preset = any(o.startswith("preset=") for o in variant_overrides)
     base = [f"env={task}"]
     if not has_preset:
         base.append(f"preset={args.preset}")
     base += variant_overrides
-    base += [
-        "seed=[" + ",".join(str(s) for s in range(seeds)) + "]",
-        f"total_steps={total_steps}",
-        "progress=false",
-        "tensorboard=false",
-    ]
+    factor = STEP_FACTORS.get((study, variant), 1.0)
+    steps = []
+    if args.total_steps is not None or factor != 1.0:
+        total = args.total_steps
+        if total is None:  # the task's budget under the command's preset (the one a factor scales)
+            from relara_jax.cli import compose
+
+            total = compose([f"env={task}", f"preset={args.preset}", *args.extra]).total_steps
+        steps = [f"total_steps={int(total * factor)}"]
+    base += ["seed=[" + ",".join(str(s) for s in range(seeds)) + "]", *steps, "progress=false", "tensorboard=false"]
     return base + list(args.extra)
 
 

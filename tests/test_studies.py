@@ -233,7 +233,7 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     write("presets", "paper", [(2048, 10.0, (nan, 2.0)), (4096, 20.0, (1.0, nan)), (6144, 30.0, (3.0, 4.0)),
                                (8192, 40.0, (5.0, 6.0))])
     write("presets", "parallel", [(4096, 12.0, (0.5, 2.0)), (8192, 20.0, (1.5, 4.0))])
-    write("table1", "relara", [(102400 * k, 15.0 * k, (float(k), k + 2.0)) for k in range(1, 5)])
+    write("table1_1m", "relara", [(102400 * k, 15.0 * k, (float(k), k + 2.0)) for k in range(1, 5)])
     doc = tmp_path / "results.md"
     assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
     text = doc.read_text()
@@ -330,12 +330,16 @@ def test_sweep_preset_study_composes_both_presets_and_its_report_compares_them_a
     assert default.seeds == tuple(range(32)) and sweep.seeds == tuple(range(32))
     assert (default.preset, default.num_envs, default.grad_steps, default.policy_agent.batch_size) == ("parallel", 2048, 12, 4096)
     assert (sweep.preset, sweep.num_envs, sweep.grad_steps, sweep.policy_agent.batch_size) == ("sweep", 2048, 16, 128)
-    assert (default.total_steps, sweep.total_steps) == (1_000_000, 2_400_000)
+    # without --total-steps: the task's budget under --preset, and 2.4 x that for preset=sweep
+    assert (default.total_steps, sweep.total_steps) == (3_072_000, int(3_072_000 * 2.4))
     # --seeds still wins, and the other studies keep 5 seeds and --total-steps
     assert compose(studies.overrides_for(studies.parse_args(["sweep_preset", "--seeds", "3"]), "ant_far",
                                          variants["sweep"], "sweep_preset", "sweep")).seeds == (0, 1, 2)
     table1 = compose(studies.overrides_for(args, "ant_far", ["beta=0.2"], "table1", "relara"))
-    assert table1.seeds == tuple(range(5)) and table1.total_steps == 1_000_000
+    # without --total-steps a variant trains the task's own budget, the train command's default
+    assert table1.seeds == tuple(range(5)) and table1.total_steps == compose(["env=ant_far"]).total_steps == 3_072_000
+    given = studies.parse_args(["table1", "--total-steps", "2e6"])
+    assert compose(studies.overrides_for(given, "ant_far", ["beta=0.2"], "table1", "relara")).total_steps == 2_000_000
 
     out = tmp_path / "results"
     (out / "sweep_preset").mkdir(parents=True)
