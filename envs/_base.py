@@ -8,6 +8,7 @@ so a jitted rollout that starts from a reset state never retraces on its second 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -83,8 +84,8 @@ class MjxTask(Env):
         self._action_low, self._action_high = ctrl_range[:, 0], ctrl_range[:, 1]
 
     # -- Brax Env API -------------------------------------------------------------------
-    @property
-    def observation_size(self) -> int:
+    @functools.cached_property
+    def observation_size(self) -> int:  # traces reset: once per env
         return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
 
     @property

@@ -36,6 +36,7 @@ docs/tasks.md measure what this changes against CPU MuJoCo on the file's own mod
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -287,8 +288,8 @@ class FetchTask(Env):
             mocap_pos=f32(self.start.mocap_pos), mocap_quat=f32(self.start.mocap_quat))
 
     # -- Brax Env API -------------------------------------------------------------------
-    @property
-    def observation_size(self) -> int:
+    @functools.cached_property
+    def observation_size(self) -> int:  # traces reset: once per env
         return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
 
     @property

@@ -83,7 +83,10 @@ def polyak(target, online, tau):
 
 def cond_or_zeros(pred, update, carry):
     """`update(carry) -> (carry, metrics)` where `pred` holds; else `carry` unchanged and zero
-    metrics of the same structure. With an unbatched `pred` this stays a real `lax.cond`."""
+    metrics of the same structure. With an unbatched `pred` this stays a real `lax.cond`.
+    `update` is traced once: jitted, its trace is cached, so the shape query and the cond share
+    it (nested conds would otherwise trace the innermost update 2^depth times)."""
+    update = jax.jit(update)
     metrics_shape = jax.eval_shape(update, carry)[1]
 
     def skip(carry):
