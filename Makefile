@@ -24,10 +24,11 @@ TRAIN_TASK := $(if $(filter env=% resume=%,$(ARGS)),,env=ant_far)
 train: $(STAMP)
 	$(PY) -m relara_jax.train $(TRAIN_TASK) $(ARGS)
 
-# Two workers, one test file each at a time: files keep their shared compiled functions.
+# Two workers, one test file (or one group of files, tests/conftest.py's GROUPS) each at a time:
+# the files of a group share their compiled functions.
 PYTEST_WORKERS ?= 2
 test: $(STAMP) render-deps
-	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
 
 test-slow: $(STAMP) render-deps
 	$(PY) -m pytest -m slow $(PYTEST_ARGS)

@@ -56,7 +56,34 @@ def impl(data: mjx.Data):
     return getattr(data, "_impl", data)
 
 
-class MjxTask(Env):
+class MjxEnv(Env):
+    """What every task on `mujoco.mjx` shares: the Brax `Env` API over the model `self.sys`,
+    `self._n_frames` substeps of `mjx.step` per env step."""
+
+    sys: mjx.Model
+    _n_frames: int
+
+    @functools.cached_property
+    def observation_size(self) -> int:  # traces reset: once per env
+        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        return float(self.sys.opt.timestep) * self._n_frames
+
+    def substeps(self, data: mjx.Data) -> mjx.Data:
+        """`self._n_frames` steps of `mjx.step`, in one scan."""
+        def substep(d, _):
+            return mjx.step(self.sys, d), None
+
+        return jax.lax.scan(substep, data, None, length=self._n_frames)[0]
+
+
+class MjxTask(MjxEnv):
     """A sparse-reward task on a MuJoCo model, stepped with `mujoco.mjx` directly.
 
     `robot` names the model file (`ant`, `walker2d`, `humanoid`, `humanoidstandup`), `model`
@@ -84,21 +111,9 @@ class MjxTask(Env):
         self._action_low, self._action_high = ctrl_range[:, 0], ctrl_range[:, 1]
 
     # -- Brax Env API -------------------------------------------------------------------
-    @functools.cached_property
-    def observation_size(self) -> int:  # traces reset: once per env
-        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
-
     @property
     def action_size(self) -> int:
         return int(self.sys.nu)
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
-    def dt(self) -> float:
-        return float(self.sys.opt.timestep) * self._n_frames
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -110,12 +125,7 @@ class MjxTask(Env):
         return self._template.replace(qpos=qpos, qvel=qvel)
 
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
-        data = data.replace(ctrl=action)
-
-        def substep(d, _):
-            return mjx.step(self.sys, d), None
-
-        return jax.lax.scan(substep, data, None, length=self._n_frames)[0]
+        return self.substeps(data.replace(ctrl=action))
 
     def _noisy_start(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Uniform noise on qpos and qvel (walker and humanoids); the ant overrides qvel."""

@@ -36,17 +36,16 @@ docs/tasks.md measure what this changes against CPU MuJoCo on the file's own mod
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from etils import epath
 from mujoco import mjx
 
-from ._base import f32
+from ._base import MjxEnv, f32
 from ._physics import check_choice
 
 FETCH_ASSETS = epath.Path(__file__).parent / "assets" / "fetch"
@@ -259,7 +258,7 @@ def _mat2euler(mat: jax.Array) -> jax.Array:
     return jnp.stack([x, y, z])
 
 
-class FetchTask(Env):
+class FetchTask(MjxEnv):
     """One Fetch task; `pipeline_state` is an `mjx.Data` whose `userdata` holds the goal and
     whose body frames and velocities are those of its qpos and qvel (what `mj_forward`
     leaves after the authors' step), so the next step reads the gripper's pose from it."""
@@ -280,6 +279,7 @@ class FetchTask(Env):
         if ls_iterations is not None:
             self.mj_model.opt.ls_iterations = ls_iterations
         self.sys = mjx.put_model(self.mj_model)
+        self._n_frames = config.n_substeps
         self.layout = Layout.of(self.mj_model)
         self.start = settle(self.mj_model, self.task)
         self._template = mjx.make_data(self.sys)
@@ -287,22 +287,10 @@ class FetchTask(Env):
             qpos=f32(self.start.qpos), qvel=f32(self.start.qvel),
             mocap_pos=f32(self.start.mocap_pos), mocap_quat=f32(self.start.mocap_quat))
 
-    # -- Brax Env API -------------------------------------------------------------------
-    @functools.cached_property
-    def observation_size(self) -> int:  # traces reset: once per env
-        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
-
+    # -- Brax Env API (the rest is MjxEnv's) ---------------------------------------------
     @property
     def action_size(self) -> int:
         return 4
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
-    def dt(self) -> float:
-        return float(self.sys.opt.timestep) * self.config.n_substeps
 
     @property
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -326,11 +314,7 @@ class FetchTask(Env):
         mocap_pos = data.xpos[gripper] + self.config.action_scale * a[:3]
         mocap_quat = data.xquat[gripper] + jnp.asarray(_TARGET_QUAT_DELTA, jnp.float32)
         data = data.replace(mocap_pos=f32(mocap_pos[None]), mocap_quat=f32(mocap_quat[None]))
-
-        def substep(d, _):
-            return mjx.step(self.sys, d), None
-
-        data = jax.lax.scan(substep, data, None, length=self.config.n_substeps)[0]
+        data = self.substeps(data)
         data = data.replace(qpos=data.qpos.at[jnp.asarray(self.layout.finger_qpos)].set(0.0))
         return self.forward_kinematics(data)
 

@@ -32,12 +32,39 @@ LONGEST_FIRST = ("test_envs.py", "test_trainer.py", "test_sac_settings.py", "tes
                  "test_wrappers.py", "test_td3.py", "test_collection.py")
 
 
+# Files whose tests share compiled functions within one process (`_env_fixtures`' cached envs;
+# test_checkpoint's micro sweep, which test_signal, test_evaluate and test_hardware reuse) form one
+# xdist group: `make test` (`--dist loadgroup`) runs a group on one worker, every other file alone.
+GROUPS = {"test_envs.py": "mjx_envs", "test_env_tasks.py": "mjx_envs", "test_wrappers.py": "mjx_envs",
+          "test_mountain_car.py": "mjx_envs", "test_checkpoint.py": "micro_sweep", "test_signal.py": "micro_sweep",
+          "test_evaluate.py": "micro_sweep", "test_hardware.py": "micro_sweep"}
+
+
+def group_of(item) -> str:
+    return GROUPS.get(item.path.name, item.path.name)
+
+
+class _Groups:
+    @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+    def pytest_collection_modifyitems(self, items):
+        for item in items:
+            item.add_marker(pytest.mark.xdist_group(group_of(item)))
+
+
+def pytest_configure(config):
+    config.pluginmanager.register(_Groups(), "relara-xdist-groups")
+
+
 @pytest.hookimpl(trylast=True)  # after `-m`/`-k` deselection
 def pytest_collection_modifyitems(session, config, items):
     if not items:
         raise pytest.UsageError("no tests were selected: an empty test run must not pass")
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+    group_rank = {}
+    for item in items:
+        group_rank[group_of(item)] = min(group_rank.get(group_of(item), len(rank)), rank.get(item.path.name, len(rank)))
+    # stable: each group keeps its files together, each file its order
+    items.sort(key=lambda item: (group_rank[group_of(item)], rank.get(item.path.name, len(rank))))
     if not any(item.get_closest_marker("slow") for item in items):
         os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
         jax.config.update("jax_disable_most_optimizations", True)
