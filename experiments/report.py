@@ -594,39 +594,34 @@ def section_table1_1m(results, data, doc_dir):
     lines, cards = header_lines(results, "table1_1m", data, COMMANDS["table1_1m"])
     header = ["Task", "env steps/run", "ReLara ours (whole training)", "ReLara ours (final 10%)", "ReLara paper",
               "SAC ours (whole training)", "SAC ours (final 10%)", "SAC paper"]
-    header += [f"{b} ours (paper)" for b in ("TD3", "PPO", "RND", "ROSA", "ExploRS")]
-    header += ["run-chunks with an ended episode (" + " / ".join(lb for _, lb in BASELINE_LABELS) + ")"]
+    header += [f"{b} ours (paper)" for b in ("TD3", "PPO", "RND")]
+    labels = [(v, lb) for v, lb in BASELINE_LABELS if v in ("relara", "sac", "td3", "ppo", "rnd")]
+    header += ["run-chunks with an ended episode (" + " / ".join(lb for _, lb in labels) + ")"]
     table = []
-    for task in TASKS + MISSING_TASKS:
+    for task in TASKS:
         name = PAPER_NAMES.get(task, task)
         paper = dict(zip(PAPER_T1_COLS, PAPER_T1[name], strict=True))
-        if task in MISSING_TASKS:
-            row = [name, "–", "no such task here", "–", paper["ReLara"], "no such task here", "–", paper["SAC"]]
-        else:
-            stats = {v: run_stats(data[(task, v)]) if (task, v) in data else None for v in ("relara", "sac")}
-            steps = max((s[2] for s in stats.values() if s), default=None)
-            row = [f"{name} (`{task}`)", str(steps) if steps else NOT_RUN]
-            for v, col in (("relara", "ReLara"), ("sac", "SAC")):
-                s = stats[v]
-                row += [fmt_task(task, s[0]) if s else NOT_RUN, fmt_task(task, s[1]) if s else NOT_RUN, paper[col]]
+        stats = {v: run_stats(data[(task, v)]) if (task, v) in data else None for v in ("relara", "sac")}
+        steps = max((s[2] for s in stats.values() if s), default=None)
+        row = [f"{name} (`{task}`)", str(steps) if steps else NOT_RUN]
+        for v, col in (("relara", "ReLara"), ("sac", "SAC")):
+            s = stats[v]
+            row += [fmt_task(task, s[0]) if s else NOT_RUN, fmt_task(task, s[1]) if s else NOT_RUN, paper[col]]
         for b in ("TD3", "PPO", "RND"):
-            rows = data.get((task, b.lower())) if task not in MISSING_TASKS else None
+            rows = data.get((task, b.lower()))
             if rows:
                 whole, final, _ = run_stats(rows)
                 row.append(f"{fmt_task(task, whole)}; final {fmt_task(task, final)} (paper {paper[b]})")
             else:
                 row.append(f"{NOT_RUN} ({paper[b]})")
-        row += [f"{NOT_IMPLEMENTED} ({paper[b]})" for b in ("ROSA", "ExploRS")]
-        row += [" / ".join(ended_chunks(data.get((task, v), [])) for v, _ in BASELINE_LABELS)
-                if task not in MISSING_TASKS else "–"]
+        row.append(" / ".join(ended_chunks(data.get((task, v), [])) for v, _ in labels))
         table.append(row)
     body = ["## Table 1 at 1M env steps, with the earlier parallel preset", "", *lines, "",
             "Ours: average episodic return over the whole of training (the mean over chunks of each run's "
             "`episode_return_mean`, then mean ± standard error across seeds, as the paper's Table 1), and the "
             "final return (the last 10% of training). The paper's MountainCar row is scaled by 1/100 (its "
             "success reward is 100); ours is shown raw and /100. TD3, PPO and RND (`algo=td3|ppo|rnd`, CleanRL "
-            "defaults) show our whole-training and final figures beside the paper's; ExploRS and ROSA (`algo=explors|rosa`) and "
-            "the Fetch tasks (`robot_reach`, `robot_push`) have no runs yet. A return is "
+            "defaults) show our whole-training and final figures beside the paper's. A return is "
             "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
             "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
             "episodes, biased towards the episodes that end early.", "",
@@ -665,7 +660,7 @@ def _ablation(results, data, study, title, variants, paper, note, beta_mode=Fals
                 s = run_stats(data[(task, key)]) if (task, key) in data else None
             if s:
                 steps = s[2]
-            ours = "no such task here" if task in MISSING_TASKS else (fmt_task(task, s[0]) if s else NOT_RUN)
+            ours = fmt_task(task, s[0]) if s else NOT_RUN
             cells += [ours, paper[name][i]]
         row.append("–" if task in MISSING_TASKS else (str(steps) if steps else NOT_RUN))
         table.append(row + cells)

@@ -17,6 +17,9 @@ from mujoco import mjx
 from relara_jax import envs
 
 MJX_TASKS = [n for n in envs.names() if n != "mountain_car"]
+# XLA's optimisations for one jitted function, where the default run turns them off for all
+# (tests/conftest.py): for a program that runs much longer than it compiles.
+OPTIMIZED = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
 
 
 class Compiled:

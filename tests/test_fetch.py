@@ -7,7 +7,9 @@ perturbation of qpos. Rewards are checked on hand-built states around the 0.05 m
 and the goal and block starts against their ranges.
 
 MJX compiles the Fetch step slowly on CPU, so the default run compiles one reach step and
-reuses it; the push rollout is slow.
+reuses it; the push rollout is slow. That step keeps XLA's optimisations, which the default run
+otherwise turns off (tests/conftest.py): without them one step runs for 3.1 s on a 2-core CPU,
+with them 0.02 s, for 9 s more of compiling.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from _env_fixtures import aval_differences, avals
+from _env_fixtures import OPTIMIZED, aval_differences, avals
 from relara_jax.envs import fetch
 
 from relara_jax import envs
@@ -41,7 +43,7 @@ def file_model(task: str) -> mujoco.MjModel:
 @functools.cache
 def jitted(task: str, **overrides):
     env = task_env(task, **overrides)
-    return jax.jit(env.reset), jax.jit(env.step)
+    return jax.jit(env.reset), jax.jit(env.step, compiler_options=OPTIMIZED)
 
 
 @functools.cache

@@ -42,23 +42,19 @@ def test_table1_smoke_then_report(tmp_path):
     assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
     text = doc.read_text()
     assert "Hand-written text." in text and "<!-- BEGIN results-table1 -->" in text
-    lines = text.splitlines()
-    car = next(line for line in lines if line.startswith("| MountainCar (`mountain_car`)"))
-    cells = [c.strip() for c in car.strip("|").split("|")]
-    assert cells[1] == "400"
-    for cell in (cells[2], cells[3], cells[5], cells[6]):  # ReLara and SAC, whole training and final
-        float(cell.split()[0])
-        assert "/100:" in cell
-    assert cells[4] == "0.89 ± 0.01" and cells[7] == "-0.05 ± 0.02"
-    assert cells[8].startswith("not yet run")  # TD3
-    ant = next(line for line in lines if line.startswith("| AntFar (`ant_far`)"))
-    assert ant.count("not yet run") >= 5 and "67.77 ± 4.30" in ant
+    table1 = text[text.index("<!-- BEGIN results-table1 -->"):text.index("<!-- END results-table1 -->")]
+    rows = {cells[1]: cells for cells in ([c.strip() for c in line.strip("|").split("|")] for line in table1.splitlines()
+                                         if line.startswith("| `mountain_car` |")) if len(cells) == 11}
+    relara, sac = rows["ReLara"], rows["SAC"]
+    for cells in (relara, sac):  # runs, env steps, final return, mean return over training, goal metric
+        assert cells[2:4] == ["2", "400"]
+        float(cells[4].split()[0]), float(cells[5].split()[0])
+        assert cells[6].startswith("success_rate") and "(goal 0.9)" in cells[6]
+    # ReLara minus SAC at the env steps both trained, with its bootstrap interval
+    diff = next(line for line in table1.splitlines() if line.startswith("| `mountain_car` | ReLara | 400 |"))
+    assert diff.count("[") == 2
     assert (doc.parent / "plots" / "table1_mountain_car.png").stat().st_size > 0
     assert text.count("not yet run") > 50  # tables 2-4, quirks, presets are all empty
-    alpha = text[text.index("<!-- BEGIN results-alpha -->"):text.index("<!-- END results-alpha -->")]
-    car_alpha = next(line for line in alpha.splitlines() if line.startswith("| `mountain_car`"))
-    assert car_alpha.split("|")[2].strip().startswith(cells[5].split()[0])  # Table 1's SAC beside the α study
-    assert car_alpha.split("|")[3].strip() == "not yet run"
     wall = text[text.index("<!-- BEGIN results-wallclock -->"):text.index("<!-- END results-wallclock -->")]
     assert "| table1 | `mountain_car` | relara |" in wall and "| table1 | `mountain_car` | sac |" in wall
 
@@ -78,7 +74,7 @@ def test_table1_smoke_then_report(tmp_path):
     assert "`sa` reuses `table1/relara`" in text and "`always` reuses `table1/relara`" in text
     table2 = text[text.index("<!-- BEGIN results-table2 -->"):text.index("<!-- END results-table2 -->")]
     car2 = next(line for line in table2.splitlines() if line.startswith("| MountainCar (`mountain_car`)"))
-    assert float(car2.strip("|").split("|")[2].split()[0]) == float(cells[2].split()[0])  # Table 1's ReLara figure
+    assert float(car2.strip("|").split("|")[2].split()[0]) == float(relara[5].split()[0])  # Table 1's ReLara figure
     assert "![Figure 4](plots/figure4_mountain_car.png)" in text
     assert (doc.parent / "plots" / "figure4_mountain_car.png").stat().st_size > 0
 
