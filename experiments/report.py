@@ -234,6 +234,11 @@ def by_run(rows, beta=None):
     return {k: sorted(v, key=lambda r: r["env_steps"]) for k, v in runs.items()}
 
 
+def last_tenth(chunks):
+    """The last 10% of a run's chunks (at least one): what every "final" figure averages."""
+    return chunks[-max(1, math.ceil(0.1 * len(chunks))):]
+
+
 def run_stats(rows, beta=None):
     """(whole-training mean ± s.e., final mean ± s.e., env steps per run) across seeds."""
     runs = by_run(rows, beta)
@@ -243,7 +248,7 @@ def run_stats(rows, beta=None):
     for chunks in runs.values():
         values = [c["episode_return_mean"] for c in chunks]
         whole.append(_mean(values))
-        final.append(_mean(values[-max(1, math.ceil(0.1 * len(values))):]))
+        final.append(_mean(last_tenth(values)))
     steps = max(c["env_steps"] for chunks in runs.values() for c in chunks)
     return mean_se(whole), mean_se(final), int(steps)
 
@@ -418,11 +423,6 @@ def presets_image(doc_dir, png, title, alt, task, series):
 # -- sections --------------------------------------------------------------------------------------
 
 
-def final_return(chunks):
-    """A run's mean episodic return over its last 10% of chunks (chunks with no ended episode left out)."""
-    return _mean([c["episode_return_mean"] for c in chunks[-max(1, math.ceil(0.1 * len(chunks))):]])
-
-
 def bootstrap_difference(a, b, resamples=10_000, seed=0):
     """(mean(a) - mean(b), 2.5% and 97.5% percentiles of the same difference over `resamples`
     resamplings of each group's runs with replacement): a 95% percentile bootstrap interval."""
@@ -450,9 +450,9 @@ def table1_cells(task, rows):
     runs = by_run(rows)
     finals, wholes, metric_final, steps_to, seconds_to = [], [], [], [], []
     for chunks in runs.values():
-        finals.append(final_return(chunks))
+        tail = last_tenth(chunks)
+        finals.append(_mean([c["episode_return_mean"] for c in tail]))
         wholes.append(_mean([c["episode_return_mean"] for c in chunks]))
-        tail = chunks[-max(1, math.ceil(0.1 * len(chunks))):]
         metric_final.append(_mean([c.get(metric, float("nan")) for c in tail]))
         hit = next((c for c in chunks if isinstance(c.get(metric), float) and c[metric] >= threshold), None)
         if hit is not None:
@@ -1069,7 +1069,7 @@ def recipe_cells(task, rows, horizon):
     runs = by_run(rows)
     final_metric, reached, times, areas = [], 0, [], []
     for chunks in runs.values():
-        tail = chunks[-max(1, math.ceil(0.1 * len(chunks))):]
+        tail = last_tenth(chunks)
         value = _mean([c.get(metric, float("nan")) for c in tail])
         final_metric.append(value)
         reached += int(value >= threshold)

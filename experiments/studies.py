@@ -113,8 +113,9 @@ def recipe_variant(recipe: str, algo: str) -> str:
 # study -> list of (variant, overrides). `preset` is filled in per variant (the presets study sets its own).
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "table1": [("relara", ["beta=0.2"]), ("relara_batch_mean", ["beta=0.2", "shaping=batch_mean"]),
-               ("relara_constant", ["beta=0.2", "shaping=constant"]), ("sac", ["reward_agent=off"]), ("sac_cleanrl", ["algo=sac_cleanrl"]), ("td3", ["algo=td3"]),
-               ("ppo", ["algo=ppo"]), ("rnd", ["algo=rnd"]), ("explors", ["algo=explors"]), ("rosa", ["algo=rosa"])],
+               ("relara_constant", ["beta=0.2", "shaping=constant"]), ("sac", ["reward_agent=off"]),
+               ("sac_cleanrl", ["algo=sac_cleanrl"]), ("td3", ["algo=td3"]), ("ppo", ["algo=ppo"]), ("rnd", ["algo=rnd"]),
+               ("explors", ["algo=explors"]), ("rosa", ["algo=rosa"])],
     "table2": [("sa", ["beta=0.2", "reward_agent.input=sa"]), ("s", ["beta=0.2", "reward_agent.input=s"])],
     "table3": [(a, ["beta=0.2", f"reward_agent.active={a}"]) for a in ("always", "first_half", "second_half")],
     "table4": [("beta_sweep", ["beta=[" + ",".join(str(b) for b in BETAS) + "]"])],

@@ -26,7 +26,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 # The files that take longest in the default run (by `--durations`) start first: `make test`
-# hands whole files to its two workers, so a long file started last would leave one worker idle.
+# hands whole files (or groups of files, below) to its two workers, so a long one started last
+# would leave one worker idle.
 LONGEST_FIRST = ("test_envs.py", "test_trainer.py", "test_sac_settings.py", "test_variants.py", "test_checkpoint.py",
                  "test_signal.py", "test_cli.py", "test_ppo.py", "test_fetch.py", "test_rnd.py", "test_rosa.py", "test_explors.py",
                  "test_wrappers.py", "test_td3.py", "test_collection.py")
@@ -60,11 +61,15 @@ def pytest_collection_modifyitems(session, config, items):
     if not items:
         raise pytest.UsageError("no tests were selected: an empty test run must not pass")
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    group_rank = {}
+    def file_rank(item):
+        return rank.get(item.path.name, len(rank))
+
+    group_rank = {}  # a group starts where its longest file would
     for item in items:
-        group_rank[group_of(item)] = min(group_rank.get(group_of(item), len(rank)), rank.get(item.path.name, len(rank)))
+        group = group_of(item)
+        group_rank[group] = min(group_rank.get(group, len(rank)), file_rank(item))
     # stable: each group keeps its files together, each file its order
-    items.sort(key=lambda item: (group_rank[group_of(item)], rank.get(item.path.name, len(rank))))
+    items.sort(key=lambda item: (group_rank[group_of(item)], file_rank(item)))
     if not any(item.get_closest_marker("slow") for item in items):
         os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
         jax.config.update("jax_disable_most_optimizations", True)
