@@ -480,7 +480,7 @@ def section_table1(results, data, doc_dir):
     diff_header = ["task", "column", "at env steps", "final return: column - SAC [95% interval]",
                    "mean return over training: column - SAC [95% interval]", "paper: ReLara - SAC"]
     table, diffs, plots = [], [], []
-    for task in TASKS + ("robot_reach", "robot_push"):
+    for task in studies.TASKS:
         present = [v for v, _ in BASELINE_LABELS if (task, v) in data]
         if not present:
             continue
@@ -539,7 +539,7 @@ def section_reward_agent(data, doc_dir):
     runs at a few chunks; one plot per task."""
     header = ["task", "column", "env steps", "|dQ/dr_S|", "|dQ/da|", "ratio", "suggestion mean", "suggestion std"]
     table, plots = [], []
-    for task in TASKS + ("robot_reach", "robot_push"):
+    for task in studies.TASKS:
         present = [v for v in ("relara", "relara_batch_mean", "relara_constant") if (task, v) in data]
         if not present:
             continue
