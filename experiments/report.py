@@ -40,7 +40,8 @@ PAPER_NAMES = {
     "mountain_car": "MountainCar",
 }
 TASKS = tuple(PAPER_NAMES)
-MISSING_TASKS = ("RobotReach", "RobotPush")
+ROBOT_NAMES = {"robot_reach": "RobotReach", "robot_push": "RobotPush"}  # in Table 1's study, not in the ablations'
+MISSING_TASKS = tuple(ROBOT_NAMES.values())
 
 # The paper's Table 1: average episodic return ± standard error (MountainCar scaled by 1/100).
 PAPER_T1_COLS = ("ReLara", "ROSA", "ExploRS", "SAC", "TD3", "RND", "PPO")
@@ -509,7 +510,7 @@ def section_table1(results, data, doc_dir):
                 for key in ("final", "whole"):
                     d, lo, hi = bootstrap_difference(a[key], b[key])
                     cells.append(f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]")
-                paper = PAPER_T1.get(PAPER_NAMES.get(task, ""))
+                paper = PAPER_T1.get({**PAPER_NAMES, **ROBOT_NAMES}.get(task, ""))
                 paper_diff = "–"
                 if paper and v == "relara":
                     relara_p, sac_p = (float(paper[PAPER_T1_COLS.index(k)].split(" ")[0]) for k in ("ReLara", "SAC"))
@@ -518,8 +519,8 @@ def section_table1(results, data, doc_dir):
         png = os.path.join("plots", f"table1_{task}.png")
         plot_recipe(os.path.join(doc_dir, png), task, [(labels[v], data[(task, v)]) for v in present])
         plots.append(f"![{task}: return against wall clock and env steps]({png})")
-    note = ("Each column's runs are seeds 0-7 vmapped in one program (the ReLara columns, which differ only in the "
-            "shaping, share one program of 24 runs). Final: the last 10% of chunks; mean over training: the mean over "
+    note = ("Each column's runs are seeds 0-7 vmapped in one program; columns that differ only in the shaping "
+            "share one (the program column gives its runs: on `ant_far` the three ReLara columns trained as 24). Final: the last 10% of chunks; mean over training: the mean over "
             "all chunks, the paper's statistic; both mean ± s.e. over seeds. Goal: the recipe study's goal on its "
             "four tuning tasks, a success rate of 0.6 elsewhere; the steps and seconds to it are the medians over "
             "the runs that reach it, the seconds from the program's start (its compile included), so they depend on "
