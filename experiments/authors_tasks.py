@@ -81,8 +81,23 @@ def fetch_env(task: str):
     return gym.wrappers.TimeLimit(AuthorsFetch(reward_type="sparse"), max_episode_steps=200)
 
 
+def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
+    """The seeds of one episode's reset and of its actions, from independent streams.
+
+    gymnasium turns an integer seed into the same generator for `env.reset(seed=s)` and for
+    `env.action_space.seed(s)`, so one seed for both would make the first action a function of
+    the reset's draws: on reach, of the goal's offset, so that the first step moves towards the
+    goal. The action seed is drawn from its own `SeedSequence` instead."""
+    reset_seed = seed * 1_000_000 + episode
+    return reset_seed, int(np.random.SeedSequence([seed, episode, ACTION_STREAM]).generate_state(1)[0])
+
+
+ACTION_STREAM = 1  # tells the actions' SeedSequence from any other that (seed, episode) might key
+
+
 def run_task(task: str, episodes: int, seed: int) -> dict:
-    """Uniform random actions; each episode starts from `reset(seed=seed * 1e6 + i)`."""
+    """Uniform random actions; each episode starts from `reset(seed=seed * 1e6 + i)` and draws its
+    actions from an independent stream (`episode_seeds`)."""
     import gymnasium as gym
 
     if task in FETCH_TASKS:
@@ -93,8 +108,9 @@ def run_task(task: str, episodes: int, seed: int) -> dict:
     start = time.time()
     returns, lengths, hits, terminations = [], [], [], []
     for i in range(episodes):
-        env.reset(seed=seed * 1_000_000 + i)
-        env.action_space.seed(seed * 1_000_000 + i)
+        reset_seed, action_seed = episode_seeds(seed, i)
+        env.reset(seed=reset_seed)
+        env.action_space.seed(action_seed)
         ret, length, hit, done, terminated = 0.0, 0, False, False, False
         while not done:
             _, reward, terminated, truncated, info = env.step(env.action_space.sample())

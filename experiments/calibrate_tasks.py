@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from relara_jax.envs._physics import CANDIDATES, overrides_of
 
-from experiments._bench_util import CompileAhead
+from experiments._bench_util import CompileAhead, card_name
 from relara_jax import envs
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "results", "authors_reference.json")
@@ -100,6 +100,7 @@ class Result:
     terminated_high: float  # fraction that terminated with the torso above the healthy range
     return_se: float = float("nan")  # standard error of the mean return
     sweep: dict[float, tuple[float, float]] = dataclasses.field(default_factory=dict)  # thr -> (return, any)
+    measured_on: str = ""  # the device, jax and date of the process that measured the row ("" before it was kept)
 
     def misses(self) -> list[str]:
         """The figures outside the calibration goal (empty when all three are within it)."""
@@ -121,6 +122,14 @@ SETTINGS = {
     "brax": {"model": "brax"},
     **{name: overrides_of(physics) for name, physics in CANDIDATES.items()},
 }
+
+
+def this_machine() -> str:
+    """Where this process measures: the device (a CPU with its cores), jax and the date."""
+    device = jax.devices()[0]
+    name = (f"CPU ({platform.machine()}, {os.cpu_count()} cores)" if device.platform == "cpu"
+            else f"{device.platform.upper()} {card_name()}")
+    return f"{name}, jax {jax.__version__}, {datetime.date.today().isoformat()}"
 
 
 def torso_height(env, data):
@@ -380,6 +389,7 @@ def main(argv: list[str] | None = None) -> None:
         compiled, compile_s = ahead.get(index)
         for result in calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label, compiled, siblings):
             result.seconds += compile_s
+            result.measured_on = this_machine()
             done.append((task, env, result))
             print(f"{result.label}: return {result.mean_return:.2f}, length {result.mean_length:.1f}, "
                   f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
@@ -415,12 +425,12 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.out != "none":
         command = "python -m experiments.calibrate_tasks " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-        device = jax.devices()[0]
+        # A merged row kept before rows recorded their machine was measured by the process that merged it.
+        machines = sorted({r.measured_on or this_machine() for r in results})
         body = [
-            f"Produced by `{command.strip()}` on {datetime.date.today().isoformat()}, "
-            f"{device.platform.upper()} ({platform.machine()}, {os.cpu_count()} cores), "
-            f"jax {jax.__version__}, seed {args.seed}. Each task: {args.episodes} environments, "
-            "uniform random actions, the first episode of each environment counted. "
+            f"Produced by `{command.strip()}`; rows measured on {'; '.join(machines)}, seed {args.seed}. "
+            "Each row: as many environments as its episodes, uniform random actions, the first episode of "
+            "each environment counted. "
             + f"Authors' figures: {FETCH_SOURCE if tasks and set(tasks) <= set(FETCH_TASKS) else AUTHORS_SOURCE}.",
             "",
             main_table,
