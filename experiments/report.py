@@ -6,8 +6,9 @@ Statistics, as the paper's tables: per run, the mean over its chunks of `episode
 (the average episodic return over the whole of training, an area under the learning curve);
 then the mean and the standard error (sample std / sqrt(n)) over seeds. The final return is
 the mean over the last 10% of the chunks (at least one) of each run, then over seeds. Learning
-curves (mean ± s.e. across seeds) go to `plots/` next to the document. Every cell without data
-reads "not yet run". Sections are written with `write_section`, so text outside the markers is
+curves (mean ± s.e. across seeds) go to `plots/` next to the document. A table leaves out the
+rows without data and names them once below it (`folded_table`); a study not run is one line.
+Sections are written with `write_section`, so text outside the markers is
 kept.
 """
 
@@ -26,8 +27,7 @@ from experiments import _bench_util as bu
 from experiments import studies
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-NOT_RUN = "not yet run"
-NOT_IMPLEMENTED = "not yet implemented"
+NOT_RUN = "not yet run"  # a cell no study has measured; `folded_table` cuts it before a table is written
 # Table 1's variants (experiments/studies.py) and their labels, in plotting order.
 BASELINE_LABELS = (("relara", "ReLara"), ("relara_batch_mean", "ReLara, batch-mean r_S"),
                    ("relara_constant", "ReLara, r_S = +1"), ("sac", "SAC"), ("sac_cleanrl", "SAC, CleanRL's settings"),
@@ -138,25 +138,60 @@ def load(results: str) -> dict[str, dict[tuple[str, str], list[dict]]]:
     return out
 
 
-def resolve_aliases(data) -> dict[tuple[str, str, str], tuple[str, str]]:
+def _flat(config: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in config.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
+    return out
+
+
+def recipe_of(results: str, study: str, task: str, variant: str) -> dict | None:
+    """The settings the recipe study changed (`studies.BASE`'s fields), from a variant's sidecar;
+    a field its config lacks was trained before the field existed, at BASE's value. None without
+    a recorded config."""
+    from experiments import studies
+
+    config = load_meta(results, study, task, variant).get("config")
+    if not config:
+        return None
+    flat, base = _flat(config), dict(o.split("=", 1) for o in studies.BASE)
+    return {key: str(flat.get(key, value)).lower() for key, value in base.items()}
+
+
+def resolve_aliases(data, results: str) -> dict[tuple[str, str, str], tuple[str, str]]:
     """Fills each aliased (study, variant) of `studies.ALIASES` that has no CSV of its own with
-    the rows of the variant it reuses (`studies.py` trains it only once: same config), from the
-    other study or from its earlier 1M-step runs (`<other>_1m`): the one whose runs trained as many
-    env steps as the study's own variants on that task. Returns {(study, task, variant): (other
-    study, other variant)} of the cells filled."""
+    the rows of the variant it reuses (`studies.py` trains it only once: same config): the runs
+    its sidecar names (`studies.record_reuse`), or, for runs from before such records, those of
+    the other study or of its earlier 1M-step runs (`<other>_1m`) trained with the study's own
+    recipe (`recipe_of`: the same settings of the recipe study as the study's own runs of the
+    task, or of any task where it has none) and, on a task the study ran, as many env steps.
+    Returns {(study, task, variant): (other study, other variant)} of the cells filled."""
     from experiments import studies
 
     def steps(rows):
         return max(r["env_steps"] for r in rows)
 
     filled = {}
-    for (study, variant), (other, other_variant) in studies.ALIASES.items():
+    for path in sorted(glob.glob(os.path.join(results, "*", "*__*.json"))):  # the reuses studies.py recorded
+        with open(path) as f:
+            meta = json.load(f)
+        if "reused" in meta:
+            other, other_variant = meta["reused"].split("/")
+            rows = data.get(other, {}).get((meta["task"], other_variant))
+            if rows:
+                data[meta["study"]][(meta["task"], meta["variant"])] = rows
+                filled[(meta["study"], meta["task"], meta["variant"])] = (other, other_variant)
+    for (study, variant), (other, other_variant) in studies.ALIASES.items():  # runs from before the records
+        own_cells = list(data.get(study, {}))
         for source in (other, f"{other}_1m"):
             for (task, v), rows in list(data.get(source, {}).items()):
                 if v != other_variant or (task, variant) in data.get(study, {}):
                     continue
-                own = [r for (t, _), r in data.get(study, {}).items() if t == task]
-                if own and steps(own[0]) != steps(rows):
+                own = [(t, w) for t, w in own_cells if t == task]
+                if own and steps(data[study][own[0]]) != steps(rows):
+                    continue
+                recipes = {str(recipe_of(results, study, t, w)) for t, w in own or own_cells}
+                if str(recipe_of(results, source, task, v)) not in recipes:
                     continue
                 data[study][(task, variant)] = rows
                 filled[(study, task, variant)] = (source, other_variant)
@@ -285,9 +320,11 @@ def header_lines(results, study, data, command):
     metas = [load_meta(results, study, t, v) for (t, v) in sorted(data)]
     cards = sorted({r.get("card", "") for rows in data.values() for r in rows[:1]} - {""})
     dates = sorted({r.get("date", "") for rows in data.values() for r in rows[:1]} - {""})
-    lines = [f"- **Command:** `{command}`",
-             f"- **Card:** {', '.join(cards) if cards else 'not yet run'}",
-             f"- **Date:** {(dates[0] + ' … ' + dates[-1]) if len(dates) > 1 else (dates[0] if dates else 'not yet run')}"]
+    lines = [f"- **Command:** `{command}`"]
+    if cards:
+        lines.append(f"- **Card:** {', '.join(cards)}")
+    if dates:
+        lines.append(f"- **Date:** {(dates[0] + ' … ' + dates[-1]) if len(dates) > 1 else dates[0]}")
     produced = sorted({m["command"] for m in metas if m.get("command")})
     for command_used in produced:
         lines.append(f"- **Data produced by:** `{command_used}`")
@@ -310,9 +347,8 @@ def honesty(cards, results=None, study=None):
     written = discussion(results, study) if results and study else None
     if written and cards:
         return written
-    if not cards:
-        return ("_No GPU results exist yet: this section has not been run. Every \"not yet run\" cell is "
-                "filled by the command above._")
+    if not cards:  # not run: its tables say so, once each
+        return ""
     if all(c.startswith("CPU") or "(cpu)" in c for c in cards):
         return ("_No GPU results exist yet: the numbers in this section come from a tiny CPU smoke run that only "
                 "proves the pipeline works; they say nothing about the algorithm._")
@@ -424,6 +460,35 @@ def presets_image(doc_dir, png, title, alt, task, series):
 # -- sections --------------------------------------------------------------------------------------
 
 
+def folded_table(header, rows, keys=1):
+    """`rows` as Markdown without the cells no study measured, then one line naming what was not run.
+
+    A row none of whose own cells (after the first `keys`, the paper's columns aside) holds a
+    figure is left out and named once in that line (a first column all of whose rows are left
+    out, by that column alone); in the other rows an unmeasured cell reads "–". With no row
+    left, the line stands for the whole table."""
+    ours = [i for i, h in enumerate(header) if i >= keys and "paper" not in h.lower()]
+    rows = [[str(c) for c in row] for row in rows]
+    unrun = [all(row[i].startswith(NOT_RUN) or row[i] in ("–", "") for i in ours) for row in rows]
+    if all(unrun):
+        return "Not run: the command above produces this table."
+    left: dict[str, list[str]] = {}  # the rest of a row's key (its variant) -> the first columns (its tasks)
+    for row, out in zip(rows, unrun, strict=True):
+        if not out:
+            continue
+        whole = all(u for r, u in zip(rows, unrun, strict=True) if r[0] == row[0])
+        first = row[0].replace("`", "")
+        rest = "" if whole else " ".join(c.replace("`", "") for c in row[1:keys] if not c.startswith(NOT_RUN))
+        if first not in left.setdefault(rest, []):
+            left[rest].append(first)
+    left = [", ".join(firsts) if not rest else f"{rest} ({', '.join(firsts)})" for rest, firsts in left.items()]
+    kept = [row for row, out in zip(rows, unrun, strict=True) if not out]
+    dashed = any(c.startswith(NOT_RUN) for row in kept for c in row)
+    notes = ([f"Rows not run: {'; '.join(left)}."] if left else []) + (['"–": not run.'] if dashed else [])
+    table = bu.markdown_table(header, [[c.replace(NOT_RUN, "–") for c in row] for row in kept])
+    return table + ("\n\n" + " ".join(notes) if notes else "")
+
+
 def bootstrap_difference(a, b, resamples=10_000, seed=0):
     """(mean(a) - mean(b), 2.5% and 97.5% percentiles of the same difference over `resamples`
     resamplings of each group's runs with replacement): a 95% percentile bootstrap interval."""
@@ -473,7 +538,7 @@ def section_table1(results, data, doc_dir):
     lines, cards = header_lines(results, "table1", data, COMMANDS["table1"])
     out = ["## Table 1: ReLara vs the baselines at each task's budget", "", *lines, ""]
     if not data:
-        return "\n".join(out + [honesty(cards, results, "table1"), ""])
+        return "\n".join(out + [folded_table([], []), ""])
     labels = dict(BASELINE_LABELS)
     header = ["task", "column", "runs", "env steps per run", "final return (last 10%)", "mean return over training",
               "goal metric (last 10%)", "runs at the goal", "env steps to the goal (median)",
@@ -626,7 +691,7 @@ def section_table1_1m(results, data, doc_dir):
             "measured only from episodes that ended inside a chunk: the last column counts the (run, chunk) rows "
             "that saw one, so a low count (long time limits, few env steps per env) means a figure from few "
             "episodes, biased towards the episodes that end early.", "",
-            bu.markdown_table(header, table), "", honesty(cards, results, "table1_1m"), ""]
+            folded_table(header, table), "", honesty(cards, results, "table1_1m"), ""]
     return "\n".join(body)
 
 
@@ -665,7 +730,7 @@ def _ablation(results, data, study, title, variants, paper, note, beta_mode=Fals
             cells += [ours, paper[name][i]]
         row.append("–" if task in MISSING_TASKS else (str(steps) if steps else NOT_RUN))
         table.append(row + cells)
-    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", honesty(cards, results, study), ""])
+    return "\n".join([f"## {title}", "", *lines, "", note, "", folded_table(header, table), "", honesty(cards, results, study), ""])
 
 
 def section_table2(results, data, _doc_dir):
@@ -708,9 +773,7 @@ def _comparison(results, data, study, title, variants, note, extra=()):
             table.append([f"`{task}`", label, str(s[2]), fmt_task(task, s[0]), fmt_task(task, s[1]),
                           bu.fmt_rate(median([r["steps_per_s"] for r in rows])), bu.fmt_rate(aggregate_rate(rows)),
                           fmt_seconds(last["compile_s"]), f"{last['wall_time']:.1f}"])
-    if not table:
-        table = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in variants.values()]
-    return "\n".join([f"## {title}", "", *lines, "", note, "", bu.markdown_table(header, table), "", *extra,
+    return "\n".join([f"## {title}", "", *lines, "", note, "", folded_table(header, table, keys=2), "", *extra,
                       honesty(cards, results, study), ""])
 
 
@@ -808,13 +871,10 @@ def section_sweep_preset(results, data, doc_dir):
             "compilation). Returns as Table 1: per run the mean over chunks (whole training) and over the last "
             "10% of chunks, then mean ± s.e. across seeds; the last column is the sweep preset's final-10% "
             "return minus the default's, in units of their combined standard error.")
-    if not trained:
-        trained = [[NOT_RUN, label] + [NOT_RUN] * 7 for label in base.values()]
-        budgets = [[NOT_RUN] * len(budget_header)]
     seeds = studies.STUDY_SEEDS["sweep_preset"]
     return "\n".join([f"## A {seeds}-seed sweep: the default preset against `preset=sweep` at equal wall clock (not in the paper)",
-                      "", *lines, "", note, "", bu.markdown_table(trained_header, trained), "",
-                      bu.markdown_table(budget_header, budgets), "",
+                      "", *lines, "", note, "", folded_table(trained_header, trained, keys=2), "",
+                      folded_table(budget_header, budgets, keys=3), "",
                       *([("Learning curves (mean ± s.e. across seeds) against env steps and against train wall "
                           "clock:"), "", *plots, ""] if plots else []),
                       honesty(cards, results, "sweep_preset"), ""])
@@ -862,7 +922,7 @@ def presets_wall_clock(data):
             "the env steps per run of the last chunk that had ended by then, and the average episodic return "
             "over the chunks so far (per run, then mean ± s.e. across seeds); a run that ended before the "
             "budget is marked finished, with its own time. Compare seconds only between rows of the same card.", "",
-            bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
+            folded_table(header, table, keys=3), ""]
 
 
 def presets_plots(data, doc_dir):
@@ -933,7 +993,7 @@ def section_alpha(results, data, _doc_dir):
             "agents of Table 1 again with `alpha_lr` 3e-3 (policy agent; the reward agent's too, or the paper's "
             "reward agent without an entropy term), everything else equal. Returns: whole training; final 10%.")
     return "\n".join(["## The entropy coefficient's learning rate at the default preset", "", *lines, "", note, "",
-                      bu.markdown_table(header, table), "", honesty(cards, results, "alpha"), ""])
+                      folded_table(header, table), "", honesty(cards, results, "alpha"), ""])
 
 
 def section_wallclock(results, data, _doc_dir):
@@ -960,7 +1020,7 @@ def section_wallclock(results, data, _doc_dir):
             "per-run settings (β, shaping, truncation rule, shaping window, α's learning rate) share one program; "
             "their rows give that program's runs and seconds. From the JSON sidecar of each "
             "study CSV; compile seconds are wall time while up to 8 other programs compiled at once.", "",
-            bu.markdown_table(header, table or [[NOT_RUN] * len(header)]), ""]
+            folded_table(header, table, keys=3), ""]
     return "\n".join(body)
 
 
@@ -1019,7 +1079,7 @@ def section_figure4(results, data, doc_dir):
             "policy agent's update samples). Both are averaged over seeds. The dashed line is the flag (0.45). "
             "Below: the learning curve (mean ± s.e. across seeds), the stages dotted.", ""]
     if not field or ("mountain_car", "relara") not in study:
-        body += [f"_{NOT_RUN}: the command above produces it._", ""]
+        body += ["Not run: the command above produces it.", ""]
         return "\n".join(body)
     png = "figure4_mountain_car.png"
     plot_field(os.path.join(doc_dir, "plots", png), field, study[("mountain_car", "relara")])
@@ -1155,7 +1215,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     data = load(args.results)
     ALIASED.clear()
-    ALIASED.update(resolve_aliases(data))
+    ALIASED.update(resolve_aliases(data, args.results))
     doc_dir = os.path.dirname(os.path.abspath(args.doc))
     for name, make in SECTIONS:
         bu.write_section(args.doc, name, make(args.results, data, doc_dir), title="Paper-reproduction results")

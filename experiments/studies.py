@@ -479,6 +479,8 @@ def measured_speeds(out: str) -> dict[tuple, float]:
     for path in glob.glob(os.path.join(out, "*", "*__*.json")):
         with open(path) as f:
             meta = json.load(f)
+        if "reused" in meta:  # trained nothing (`record_reuse`)
+            continue
         seconds = meta["train_s"] / (bu.program_runs(meta) * meta["trained_steps"])
         key = speed_key(meta["config"])
         speeds[key] = max(speeds.get(key, 0.0), seconds)
@@ -502,6 +504,19 @@ def alias_of(args, study: str, task: str, variant: str, config) -> str | None:
         return None
     other = overrides_for(args, task, dict(STUDIES[target[0]])[target[1]], *target)
     return csv_path(args, target[0], task, target[1]) if compose(other) == config else None
+
+
+def record_reuse(args, item, target: tuple[str, str]) -> None:
+    """The sidecar of a variant that trains nothing because its config is `target`'s (a study and
+    variant whose CSV holds its runs): no CSV, and `reused` naming the runs, so that the report
+    fills the variant's cells from exactly those."""
+    path = csv_path(args, item.study, item.task, item.variant)[: -len(".csv")] + ".json"
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    meta = {"study": item.study, "task": item.task, "variant": item.variant, "overrides": item.overrides,
+            "reused": "/".join(target), "date": bu.utc_now(),
+            "command": args.command, "config": item.config.to_dict()}
+    with open(path, "w") as f:
+        json.dump(meta, f, indent=2, sort_keys=True, default=str)
 
 
 def main(argv=None) -> int:
@@ -553,6 +568,7 @@ def main(argv=None) -> int:
                 reused = alias_of(args, study, task, variant, config)
                 if reused:
                     print(f"[{study}] {task} {variant}: same config as {reused}; reused, not trained", flush=True)
+                    record_reuse(args, Item(study, task, variant, overrides, config), ALIASES[(study, variant)])
                     continue
                 todo.append(Item(study, task, variant, overrides, config))
     programs = programs_for(args, todo)

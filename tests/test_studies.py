@@ -54,7 +54,8 @@ def test_table1_smoke_then_report(tmp_path):
     diff = next(line for line in table1.splitlines() if line.startswith("| `mountain_car` | ReLara | 400 |"))
     assert diff.count("[") == 2
     assert (doc.parent / "plots" / "table1_mountain_car.png").stat().st_size > 0
-    assert text.count("not yet run") > 50  # tables 2-4, quirks, presets are all empty
+    # tables 2-4, quirks and presets were not run: each is one line, no table of empty cells
+    assert "not yet run" not in text and text.count("Not run: the command above produces this table.") >= 5
     wall = text[text.index("<!-- BEGIN results-wallclock -->"):text.index("<!-- END results-wallclock -->")]
     assert "| table1 | `mountain_car` | relara |" in wall and "| table1 | `mountain_car` | sac |" in wall
 
@@ -64,6 +65,7 @@ def test_table1_smoke_then_report(tmp_path):
              "--variants", "sa", "always", "relara", "--extra", *tiny, "--out", str(out)]
     assert studies.main(argv2) == 0
     assert not (out / "table2" / "mountain_car__sa.csv").exists()
+    assert json.loads((out / "table2" / "mountain_car__sa.json").read_text())["reused"] == "table1/relara"
     assert not (out / "table3" / "mountain_car__always.csv").exists()
     field = list(csv.DictReader((out / "figure4" / "mountain_car__relara.field.csv").open()))
     assert len(field) == 2 * 2 * len(studies.FIELD_POSITIONS)  # chunks x seeds x positions
@@ -206,7 +208,7 @@ def test_variants_of_several_studies_train_as_one_program(tmp_path):
     assert "| table4 | `mountain_car` | beta_sweep (one program of 16 runs with 3 other variants) |" in wall
     table4 = text[text.index("<!-- BEGIN results-table4 -->"):text.index("<!-- END results-table4 -->")]
     car = next(line for line in table4.splitlines() if line.startswith("| MountainCar (`mountain_car`)"))
-    assert car.count("not yet run") == 0
+    assert "–" not in [c.strip() for c in car.strip("|").split("|")]  # every cell measured
 
 
 def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
@@ -265,14 +267,14 @@ def test_report_compares_the_presets_at_equal_wall_clock(tmp_path):
     paper_rows = report.load(str(out))["presets"][("mountain_car", "paper")]
     assert report.at_wall_clock("mountain_car", paper_rows, 9.9) == ("no chunk finished by 9.9 s", "–")
 
-    # a task without presets data has no rows; no presets data at all: "not yet run"
+    # a task without presets data has no rows; no presets data at all: one line for the table
     assert "`ant_far`" not in clock
     for path in (out / "presets").iterdir():
         path.unlink()
     assert report.main(["--results", str(out), "--doc", str(doc)]) == 0
     text = doc.read_text()
     section = text[text.index("<!-- BEGIN results-presets -->"):text.index("<!-- END results-presets -->")]
-    assert "### At equal wall clock" in section and "| not yet run | not yet run |" in section
+    assert "### At equal wall clock" in section and "Not run: the command above produces this table." in section
     assert "presets_mountain_car.png" not in section
 
 
