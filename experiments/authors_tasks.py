@@ -81,6 +81,9 @@ def fetch_env(task: str):
     return gym.wrappers.TimeLimit(AuthorsFetch(reward_type="sparse"), max_episode_steps=200)
 
 
+ACTION_STREAM = 1  # tells the actions' SeedSequence from any other that (seed, episode) might key
+
+
 def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
     """The seeds of one episode's reset and of its actions, from independent streams.
 
@@ -90,9 +93,6 @@ def episode_seeds(seed: int, episode: int) -> tuple[int, int]:
     goal. The action seed is drawn from its own `SeedSequence` instead."""
     reset_seed = seed * 1_000_000 + episode
     return reset_seed, int(np.random.SeedSequence([seed, episode, ACTION_STREAM]).generate_state(1)[0])
-
-
-ACTION_STREAM = 1  # tells the actions' SeedSequence from any other that (seed, episode) might key
 
 
 def run_task(task: str, episodes: int, seed: int) -> dict:

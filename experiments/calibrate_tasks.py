@@ -100,7 +100,7 @@ class Result:
     terminated_high: float  # fraction that terminated with the torso above the healthy range
     return_se: float = float("nan")  # standard error of the mean return
     sweep: dict[float, tuple[float, float]] = dataclasses.field(default_factory=dict)  # thr -> (return, any)
-    measured_on: str = ""  # the device, jax and date of the process that measured the row ("" before it was kept)
+    measured_on: str = ""  # the device, jax, date and seed of the process that measured it ("" before it was kept)
 
     def misses(self) -> list[str]:
         """The figures outside the calibration goal (empty when all three are within it)."""
@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> None:
         compiled, compile_s = ahead.get(index)
         for result in calibrate(task, env, args.episodes, args.seed, sweeps.get(task, []), label, compiled, siblings):
             result.seconds += compile_s
-            result.measured_on = this_machine()
+            result.measured_on = f"{this_machine()}, seed {args.seed}"
             done.append((task, env, result))
             print(f"{result.label}: return {result.mean_return:.2f}, length {result.mean_length:.1f}, "
                   f"any reward {result.any_reward:.2f}; terminated {result.terminated:.2f} "
@@ -426,9 +426,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.out != "none":
         command = "python -m experiments.calibrate_tasks " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
         # A merged row kept before rows recorded their machine was measured by the process that merged it.
-        machines = sorted({r.measured_on or this_machine() for r in results})
+        machines = sorted({r.measured_on or f"{this_machine()}, seed {args.seed}" for r in results})
         body = [
-            f"Produced by `{command.strip()}`; rows measured on {'; '.join(machines)}, seed {args.seed}. "
+            f"Produced by `{command.strip()}`; rows measured on {'; '.join(machines)}. "
             "Each row: as many environments as its episodes, uniform random actions, the first episode of "
             "each environment counted. "
             + f"Authors' figures: {FETCH_SOURCE if tasks and set(tasks) <= set(FETCH_TASKS) else AUTHORS_SOURCE}.",

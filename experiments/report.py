@@ -8,8 +8,7 @@ then the mean and the standard error (sample std / sqrt(n)) over seeds. The fina
 the mean over the last 10% of the chunks (at least one) of each run, then over seeds. Learning
 curves (mean ± s.e. across seeds) go to `plots/` next to the document. A table leaves out the
 rows without data and names them once below it (`folded_table`); a study not run is one line.
-Sections are written with `write_section`, so text outside the markers is
-kept.
+Sections are written with `write_section`, so text outside the markers is kept.
 """
 
 from __future__ import annotations
@@ -149,8 +148,6 @@ def recipe_of(results: str, study: str, task: str, variant: str) -> dict | None:
     """The settings the recipe study changed (`studies.BASE`'s fields), from a variant's sidecar;
     a field its config lacks was trained before the field existed, at BASE's value. None without
     a recorded config."""
-    from experiments import studies
-
     config = load_meta(results, study, task, variant).get("config")
     if not config:
         return None
@@ -179,7 +176,7 @@ def resolve_aliases(data, results: str) -> dict[tuple[str, str, str], tuple[str,
             other, other_variant = meta["reused"].split("/")
             rows = data.get(other, {}).get((meta["task"], other_variant))
             if rows:
-                data[meta["study"]][(meta["task"], meta["variant"])] = rows
+                data.setdefault(meta["study"], {})[(meta["task"], meta["variant"])] = rows
                 filled[(meta["study"], meta["task"], meta["variant"])] = (other, other_variant)
     for (study, variant), (other, other_variant) in studies.ALIASES.items():  # runs from before the records
         own_cells = list(data.get(study, {}))

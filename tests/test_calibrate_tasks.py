@@ -16,12 +16,12 @@ def _row(task, episodes, measured_on=None):
 
 def test_merged_rows_are_reported_with_their_own_machine_and_episodes(tmp_path):
     rows, doc = tmp_path / "rows.json", tmp_path / "tasks.md"
-    json.dump([_row("robot_reach", 400, "GPU SOME CARD, jax 9.9, 2000-01-01")], open(rows, "w"))
+    json.dump([_row("robot_reach", 400, "GPU SOME CARD, jax 9.9, 2000-01-01, seed 3")], open(rows, "w"))
     doc.write_text("kept above\n<!-- fetch-calibration:begin -->\nold\n<!-- fetch-calibration:end -->\nkept below\n")
     calibrate_tasks.main(["--tasks", "none", "--merge", str(rows), "--out", str(doc), "--section", "fetch-calibration"])
     text = doc.read_text()
     assert text.startswith("kept above\n") and text.endswith("kept below\n") and "old" not in text
-    assert "rows measured on GPU SOME CARD, jax 9.9, 2000-01-01" in text
+    assert "rows measured on GPU SOME CARD, jax 9.9, 2000-01-01, seed 3." in text
     assert calibrate_tasks.this_machine() not in text  # the merging process is not where the row was measured
     assert "| `robot_reach (default)` | 400 |" in text
     assert "the authors' Fetch tasks" in text
@@ -31,4 +31,4 @@ def test_a_row_kept_without_its_machine_is_credited_to_the_merging_process(tmp_p
     rows, doc = tmp_path / "rows.json", tmp_path / "tasks.md"
     json.dump([_row("walker_keep", 256)], open(rows, "w"))
     calibrate_tasks.main(["--tasks", "none", "--merge", str(rows), "--out", str(doc), "--section", "calibration"])
-    assert f"rows measured on {calibrate_tasks.this_machine()}" in doc.read_text()
+    assert f"rows measured on {calibrate_tasks.this_machine()}, seed 0." in doc.read_text()
