@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import glob
 import json
 import math
@@ -27,6 +28,7 @@ from experiments import studies
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NOT_RUN = "not yet run"  # a cell no study has measured; `folded_table` cuts it before a table is written
+TABLE_NOT_RUN = "Not run: the command above produces this table."  # what stands for a table of no figure
 # Table 1's variants (experiments/studies.py) and their labels, in plotting order.
 BASELINE_LABELS = (("relara", "ReLara"), ("relara_batch_mean", "ReLara, batch-mean r_S"),
                    ("relara_constant", "ReLara, r_S = +1"), ("sac", "SAC"), ("sac_cleanrl", "SAC, CleanRL's settings"),
@@ -144,15 +146,15 @@ def _flat(config: dict, prefix: str = "") -> dict:
     return out
 
 
-def recipe_of(results: str, study: str, task: str, variant: str) -> dict | None:
-    """The settings the recipe study changed (`studies.BASE`'s fields), from a variant's sidecar;
-    a field its config lacks was trained before the field existed, at BASE's value. None without
-    a recorded config."""
+def recipe_of(results: str, study: str, task: str, variant: str) -> tuple | None:
+    """The settings the recipe study changed (`studies.BASE`'s fields), from a variant's sidecar,
+    as (field, value) pairs; a field its config lacks was trained before the field existed, at
+    BASE's value. None without a recorded config."""
     config = load_meta(results, study, task, variant).get("config")
     if not config:
         return None
     flat, base = _flat(config), dict(o.split("=", 1) for o in studies.BASE)
-    return {key: str(flat.get(key, value)).lower() for key, value in base.items()}
+    return tuple((key, str(flat.get(key, value)).lower()) for key, value in base.items())
 
 
 def resolve_aliases(data, results: str) -> dict[tuple[str, str, str], tuple[str, str]]:
@@ -178,6 +180,7 @@ def resolve_aliases(data, results: str) -> dict[tuple[str, str, str], tuple[str,
             if rows:
                 data.setdefault(meta["study"], {})[(meta["task"], meta["variant"])] = rows
                 filled[(meta["study"], meta["task"], meta["variant"])] = (other, other_variant)
+    recipe = functools.cache(functools.partial(recipe_of, results))  # each sidecar read once per call
     for (study, variant), (other, other_variant) in studies.ALIASES.items():  # runs from before the records
         own_cells = list(data.get(study, {}))
         for source in (other, f"{other}_1m"):
@@ -187,8 +190,7 @@ def resolve_aliases(data, results: str) -> dict[tuple[str, str, str], tuple[str,
                 own = [(t, w) for t, w in own_cells if t == task]
                 if own and steps(data[study][own[0]]) != steps(rows):
                     continue
-                recipes = {str(recipe_of(results, study, t, w)) for t, w in own or own_cells}
-                if str(recipe_of(results, source, task, v)) not in recipes:
+                if recipe(source, task, v) not in {recipe(study, t, w) for t, w in own or own_cells}:
                     continue
                 data[study][(task, variant)] = rows
                 filled[(study, task, variant)] = (source, other_variant)
@@ -468,7 +470,7 @@ def folded_table(header, rows, keys=1):
     rows = [[str(c) for c in row] for row in rows]
     unrun = [all(row[i].startswith(NOT_RUN) or row[i] in ("–", "") for i in ours) for row in rows]
     if all(unrun):
-        return "Not run: the command above produces this table."
+        return TABLE_NOT_RUN
     left: dict[str, list[str]] = {}  # the rest of a row's key (its variant) -> the first columns (its tasks)
     for row, out in zip(rows, unrun, strict=True):
         if not out:
@@ -535,7 +537,7 @@ def section_table1(results, data, doc_dir):
     lines, cards = header_lines(results, "table1", data, COMMANDS["table1"])
     out = ["## Table 1: ReLara vs the baselines at each task's budget", "", *lines, ""]
     if not data:
-        return "\n".join(out + [folded_table([], []), ""])
+        return "\n".join(out + [TABLE_NOT_RUN, ""])
     labels = dict(BASELINE_LABELS)
     header = ["task", "column", "runs", "env steps per run", "final return (last 10%)", "mean return over training",
               "goal metric (last 10%)", "runs at the goal", "env steps to the goal (median)",
